@@ -1,0 +1,156 @@
+"""Quantities derived from positions and pools: U, Γ, Eulerian fields, diagnostics."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ._projection import block_mean, isotonic_with_pools
+
+__all__ = ["EulerianFields", "eulerian", "momentum"]
+
+
+def starts_from_ids(ids):
+    """Pool-start flags [n] (True at the first element of each pool) from block ids."""
+    return jnp.concatenate([jnp.ones(ids.shape[:-1] + (1,), bool), ids[..., 1:] != ids[..., :-1]],
+                           axis=-1)
+
+
+def ids_from_starts(starts):
+    return jnp.cumsum(starts.astype(jnp.int32), axis=-1) - 1
+
+
+def contact_starts(S, m, rho_max=None):
+    """Pools of an admissible configuration by contact: S = X − X̃ constant to round-off.
+
+    Used at t = 0, where no projection has been done yet; afterwards the pools come from the
+    projection itself.
+    """
+    eps = jnp.finfo(S.dtype).eps
+    width = m if rho_max is None else m / rho_max
+    scale = jnp.max(jnp.abs(S)) + jnp.sum(jnp.where(jnp.isfinite(width), width, 0.0))
+    gap = jnp.diff(S)
+    return jnp.concatenate([jnp.ones((1,), bool), gap > 64 * eps * scale])
+
+
+def _segmented_cumsum(x, starts):
+    """Cumulative sum along the last axis that restarts at every True in ``starts``."""
+
+    def combine(a, b):
+        va, fa = a
+        vb, fb = b
+        return jnp.where(fb, vb, va + vb), fa | fb
+
+    return lax.associative_scan(combine, (x, starts), axis=x.ndim - 1)[0]
+
+
+def pool_velocity(U_free, m, starts, memory):
+    """Velocity U from the free velocity and the pools of X (one frame, [n]).
+
+    ``"adhesion"``: the projection of U_free onto the tangent cone of K̃ at X, i.e. the
+    weighted isotonic regression of U_free inside each pool (the right-limit velocity).
+    ``"lagrangian"``: the mass-weighted mean of U_free over each pool (= dX/dt of
+    X_t = P(X0 + ∫U_free)). Particles alone in their pool keep U = U_free exactly.
+    """
+    ids = ids_from_starts(starts)
+    if memory == "adhesion":
+        U = isotonic_with_pools(U_free, m, starts)[0]
+    else:
+        U = block_mean(U_free, m, ids)
+    return jnp.where(congested(ids), U, U_free)
+
+
+def congested(ids):
+    """True for particles whose pool holds more than one particle."""
+    size = jax.ops.segment_sum(jnp.ones_like(ids), ids, num_segments=ids.shape[-1],
+                               indices_are_sorted=True)
+    return size[ids] > 1
+
+
+def adhesion_potential(U, U_free, m, starts):
+    """Γ_i = Σ_{j ≤ i, j in i's pool} m_j (U_j − U_free_j), at the right edge of cell i.
+
+    The sum restarts at every pool (a global cumsum would let round-off leak from one pool to
+    the next); Γ is exactly 0 off congested pools.
+    """
+    G = _segmented_cumsum(m * (U - U_free), starts)
+    return jnp.where(congested(ids_from_starts(starts)), G, jnp.zeros_like(G))
+
+
+class EulerianFields(NamedTuple):
+    """Eulerian fields per particle cell, arrays [..., n].
+
+    x: cell centres (= X). edges: right cell edges [..., n]; the left edge of cell 0 is
+    ``left``. rho: density m / cell width. rho_max: ρ* of each cell. u: velocity U.
+    gamma: adhesion potential, located at the right edges.
+    """
+
+    x: jax.Array
+    left: jax.Array
+    edges: jax.Array
+    rho: jax.Array
+    rho_max: jax.Array
+    u: jax.Array
+    gamma: jax.Array
+
+
+def cell_edges(X, m, rho_max=None):
+    """Cell edges: each gap X_{i+1} − X_i is split in proportion to the compressed widths
+    w = m/ρ* of its two particles, so a cell of a congested pool is exactly w wide (ρ = ρ*).
+    The outer half-cells of the first and last particle mirror their inner halves.
+    Returns (left edge of cell 0 [...], right edges [..., n]).
+    """
+    w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
+    wf = jnp.where(jnp.isfinite(w), w, 1.0)  # sticky particles: split gaps in half
+    frac = wf[..., :-1] / (wf[..., :-1] + wf[..., 1:])
+    inner = X[..., :-1] + frac * (X[..., 1:] - X[..., :-1])
+    if X.shape[-1] == 1:
+        half = 0.5 * wf[..., 0]
+        return X[..., 0] - half, X[..., -1:] + half[..., None]
+    last = X[..., -1:] + (X[..., -1:] - inner[..., -1:])
+    first_left = X[..., 0] - (inner[..., 0] - X[..., 0])
+    return first_left, jnp.concatenate([inner, last], axis=-1)
+
+
+def eulerian(traj, scene):
+    """ρ, u, γ on the physical line, per particle cell, for every saved frame.
+
+    Args:
+      traj: a Trajectory (or anything with X, U, Gamma [T, n] or [n]).
+      scene: the Scene that produced it (masses and ρ*).
+
+    Returns:
+      EulerianFields with arrays shaped like ``traj.X``. ρ ≤ ρ* holds iff the positions are
+      admissible.
+
+    >>> import jgranular as jg
+    >>> s = jg.two_blocks(20)
+    >>> f = jg.eulerian(jg.simulate(s, jg.SwitchingForce(0.5, 1.0), 1.0, 0.1), s)
+    >>> f.rho.shape
+    (11, 20)
+    """
+    X = traj.X
+    m = jnp.broadcast_to(scene.m, X.shape)
+    left, edges = cell_edges(X, m, scene.rho_max)
+    lefts = jnp.concatenate([left[..., None], edges[..., :-1]], axis=-1)
+    rho = m / (edges - lefts)
+    rho_max = jnp.broadcast_to(
+        jnp.ones((), X.dtype) if scene.rho_max is None else scene.rho_max, X.shape
+    )
+    return EulerianFields(X, left, edges, rho, rho_max, traj.U, traj.Gamma)
+
+
+def momentum(traj, scene):
+    """Total momentum Σ m U and Σ m U_free per frame ([T] each); they agree (projections
+    conserve momentum)."""
+    return jnp.sum(scene.m * traj.U, axis=-1), jnp.sum(scene.m * traj.U_free, axis=-1)
+
+
+def relative_density_excess(X, m, rho_max=None):
+    """max over neighbour pairs of ρ_{i+1/2}/ρ*_{i+1/2} − 1 (≤ 0 iff admissible), per frame."""
+    w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
+    need = 0.5 * (w[..., 1:] + w[..., :-1])
+    return jnp.max(need / jnp.diff(X, axis=-1), axis=-1, initial=-jnp.inf) - 1.0

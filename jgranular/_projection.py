@@ -1,0 +1,141 @@
+"""Weighted isotonic regression (pool-adjacent-violators) and the projection onto K̃.
+
+Derivative rule
+---------------
+Inside a pool B the solution is the weighted mean of the data, so the Jacobian is block
+averaging: ``∂S_i/∂y_j = w_j / w(B)`` and ``∂S_i/∂w_j = (y_j − S_B) / w(B)`` for i, j ∈ B.
+The rule is written once, as a ``jax.custom_jvp`` whose tangent map is linear and built from
+segment sums over the pools (O(N), nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's
+transpose of that linear map — again two segment sums and a gather — so forward mode (``jvp``,
+``jacfwd``, needed by Gauss-Newton fitting) and reverse mode both work and cost the same.
+A ``jax.custom_vjp`` would have blocked forward mode altogether, which is why we do not use one.
+The pools themselves are integer data and carry no derivative (the usual a.e. derivative of
+a piecewise-linear map).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _pav
+
+__all__ = ["isotonic_regression", "project", "compressed_map"]
+
+
+def _segment_sum(x, ids):
+    return jax.ops.segment_sum(x, ids, num_segments=x.shape[-1], indices_are_sorted=True)
+
+
+def block_mean(y, w, ids):
+    """Weighted mean of ``y`` over each pool, gathered back to the elements. [n] → [n]."""
+    W = _segment_sum(w, ids)
+    W = jnp.where(W > 0, W, jnp.ones_like(W))
+    return (_segment_sum(w * y, ids) / W)[ids]
+
+
+@jax.custom_jvp
+def _isotonic_with_pools(y, w, start):
+    return _pav.pav(y, w, start)
+
+
+@_isotonic_with_pools.defjvp
+def _isotonic_jvp(primals, tangents):
+    y, w, start = primals
+    dy, dw, _ = tangents
+    S, ids = _pav.pav(y, w, start)
+    W = _segment_sum(w, ids)
+    W = jnp.where(W > 0, W, jnp.ones_like(W))
+    dS = (_segment_sum(w * dy + dw * (y - S), ids) / W)[ids]
+    return (S, ids), (dS, np.zeros(ids.shape, dtype=jax.dtypes.float0))
+
+
+def isotonic_with_pools(y, w, start=None):
+    """Isotonic regression and its pools (block ids), differentiable in ``y`` and ``w``.
+
+    ``start[i]`` True forbids pooling element i with element i − 1 (independent segments).
+    Returns ``(S [..., n], block_id int32 [..., n])``.
+    """
+    if start is None:
+        start = jnp.zeros(y.shape, dtype=bool)
+    return _isotonic_with_pools(y, w, start)
+
+
+def isotonic_regression(y, weights=None):
+    """Weighted L² isotonic (non-decreasing) regression by pool-adjacent-violators.
+
+    Solves ``min_S Σ_i w_i (S_i − y_i)²`` subject to ``S_0 ≤ S_1 ≤ … ≤ S_{n−1}`` exactly, in O(n),
+    in pure JAX: it jit-compiles, runs inside ``lax.scan``, and ``vmap`` routes to a batched
+    lockstep kernel. The output dtype follows ``y``.
+
+    Autodiff: forward and reverse mode both work. The derivative rule is a ``jax.custom_jvp``
+    (block averaging over the pools, segment sums, O(n)); reverse mode is its transpose.
+
+    Args:
+      y: data, float array [n] (leading batch axes via ``vmap``).
+      weights: positive weights [n]; ones when None.
+
+    Returns:
+      The fitted non-decreasing sequence [n].
+
+    >>> import jax.numpy as jnp, jgranular as jg
+    >>> jg.isotonic_regression(jnp.array([1.0, 3.0, 2.0, 4.0]))
+    Array([1. , 2.5, 2.5, 4. ], dtype=float32)
+    """
+    y = _as_float_vector(y, "y")
+    w = jnp.ones_like(y) if weights is None else _as_float_vector(weights, "weights", like=y)
+    if w.shape != y.shape:
+        raise ValueError(f"weights must have the shape of y {y.shape}, got {w.shape}")
+    return isotonic_with_pools(y, w)[0]
+
+
+def _as_float_vector(x, name, like=None):
+    if not isinstance(x, jax.core.Tracer):
+        arr = np.asarray(x)
+        if arr.dtype.kind not in "fiub":
+            raise TypeError(f"{name} must be a real array, got dtype {arr.dtype}")
+    x = jnp.asarray(x)
+    if x.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional, got shape {x.shape}")
+    if like is not None:
+        return x.astype(like.dtype)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def compressed_map(m, rho_max=None):
+    """The maximally compressed map X̃ (any offset): X̃_{i+1} − X̃_i = (w_i + w_{i+1})/2, w = m/ρ*.
+
+    ``rho_max`` None means ρ* = 1 (no array is made); ``inf`` gives X̃ = 0 (sticky particles).
+    Centred on zero so that float32 keeps its digits where they matter.
+    """
+    width = m if rho_max is None else m / rho_max
+    gaps = 0.5 * (width[1:] + width[:-1])
+    Xt = jnp.concatenate([jnp.zeros((1,), m.dtype), jnp.cumsum(gaps)])
+    return Xt - lax.stop_gradient(0.5 * Xt[-1])
+
+
+def project(Z, m, rho_max=None):
+    """Mass-weighted L² projection of positions ``Z`` onto K̃ = {X : X − X̃ non-decreasing}.
+
+    ``X ∈ K̃`` is exactly the density constraint ρ ≤ ρ*. Differentiable in ``Z`` (both modes).
+
+    Args:
+      Z: positions [n].
+      m: masses [n] (positive).
+      rho_max: maximal densities, scalar or [n]; None for ρ* = 1.
+
+    Returns:
+      The admissible positions [n] closest to ``Z`` in the ``m``-weighted norm.
+
+    >>> import jax.numpy as jnp, jgranular as jg
+    >>> jg.project(jnp.array([0.0, 0.5]), jnp.array([1.0, 1.0]))
+    Array([-0.25,  0.75], dtype=float32)
+    """
+    Z = jnp.asarray(Z)
+    m = jnp.asarray(m, Z.dtype)
+    Xt = compressed_map(m, rho_max)
+    return isotonic_with_pools(Z - Xt, m)[0] + Xt

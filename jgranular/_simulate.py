@@ -1,0 +1,251 @@
+"""The stepper: free flight, then isotonic projection, in one jit-compiled ``lax.scan``."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _observables as obs
+from ._forces import QUADRATURES
+from ._projection import compressed_map, isotonic_with_pools
+from ._scene import Scene, validate_scene_values
+
+__all__ = ["Trajectory", "simulate", "MEMORIES", "OUTPUTS"]
+
+MEMORIES = ("adhesion", "lagrangian")
+OUTPUTS = ("X", "U", "U_free", "Gamma")
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["t", "X", "U", "U_free", "Gamma"],
+         meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """Saved frames of a simulation (a pytree).
+
+    Attributes:
+      t: save times [T] (t[0] = 0).
+      X: positions [T, n].
+      U: velocities [T, n] (right limits: the velocity just after t).
+      U_free: free velocities U0 + ∫ f ds [T, n].
+      Gamma: adhesion potential at the right cell edges [T, n]; 0 off congested pools.
+
+    Fields not asked for through ``simulate(..., outputs=...)`` are None.
+    """
+
+    t: jax.Array
+    X: jax.Array | None
+    U: jax.Array | None
+    U_free: jax.Array | None
+    Gamma: jax.Array | None
+
+    def at(self, t):
+        """The frame index saved at time ``t`` (must be a save time, to 1e-9 relative)."""
+        times = np.asarray(self.t)
+        k = int(np.argmin(np.abs(times - t)))
+        if abs(times[k] - t) > 1e-9 * max(1.0, abs(t)):
+            raise ValueError(f"t = {t} is not a save time; saved: {times}")
+        return k
+
+
+def time_grid(t_final, dt, save_at):
+    """Host-side step plan: every save time is landed on exactly.
+
+    The interval between consecutive save times s_k < s_{k+1} is cut into
+    c = ceil((s_{k+1} − s_k)/dt) equal steps, so no step is longer than ``dt`` and a save
+    time on the grid k·dt keeps steps of exactly ``dt``. Default (``save_at=None``): save
+    after every step of the grid 0, dt, 2dt, …, with a shorter last step onto ``t_final``.
+
+    Returns numpy float64 (save_times [T], step_start [K], step_size [K], slot [K]) where
+    slot[j] is the frame that step j ends on, or T when it ends on no save time.
+    """
+    if save_at is None:
+        k = int(math.ceil(t_final / dt * (1 - 1e-12)))
+        save = np.minimum(np.arange(k + 1) * dt, t_final)
+        save[-1] = t_final
+    else:
+        save = np.concatenate([[0.0], save_at]) if save_at[0] > 0 else np.asarray(save_at)
+    starts, sizes, slots = [], [], []
+    for i in range(len(save) - 1):
+        a, b = save[i], save[i + 1]
+        c = max(1, int(math.ceil((b - a) / dt * (1 - 1e-12))))
+        edges = a + (b - a) * np.arange(c + 1) / c
+        edges[-1] = b
+        starts.append(edges[:-1])
+        sizes.append(np.diff(edges))
+        slot = np.full(c, len(save))
+        slot[-1] = i + 1
+        slots.append(slot)
+    if starts:
+        return save, np.concatenate(starts), np.concatenate(sizes), np.concatenate(slots)
+    return save, np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+
+
+def _check_number(value, name):
+    if isinstance(value, jax.core.Tracer):
+        raise TypeError(f"{name} must be a concrete number (it fixes the time grid), got a tracer")
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a real number, got {value!r}") from None
+    if np.ndim(value) != 0:
+        raise TypeError(f"{name} must be a scalar, got shape {np.shape(value)}")
+    return v
+
+
+def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs):
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be a jgranular.Scene, got {type(scene).__name__}")
+    if not callable(getattr(force, "step", None)):
+        raise TypeError(
+            f"force must be a jgranular force (SwitchingForce, FunctionForce, ZeroForce), "
+            f"got {type(force).__name__}"
+        )
+    t_final = _check_number(t_final, "t_final")
+    dt = _check_number(dt, "dt")
+    if not (math.isfinite(t_final) and t_final >= 0):
+        raise ValueError(f"t_final must be finite and >= 0, got {t_final}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
+    if memory not in MEMORIES:
+        raise ValueError(f"memory must be one of {MEMORIES}, got {memory!r}")
+    if quadrature not in QUADRATURES:
+        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
+    if isinstance(outputs, str):
+        outputs = (outputs,)
+    outputs = tuple(outputs)
+    unknown = [o for o in outputs if o not in OUTPUTS]
+    if unknown or not outputs:
+        raise ValueError(f"outputs must be a non-empty subset of {OUTPUTS}, got {outputs!r}")
+    if save_at is not None:
+        if isinstance(save_at, jax.core.Tracer):
+            raise TypeError("save_at must be concrete (it fixes the time grid), got a tracer")
+        arr = np.atleast_1d(np.asarray(save_at, dtype=np.float64))
+        if arr.ndim != 1 or arr.size == 0:
+            raise ValueError(f"save_at must be a non-empty 1-D sequence of times, got {save_at!r}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"save_at must be finite, got {arr}")
+        if np.any(np.diff(arr) <= 0):
+            raise ValueError(f"save_at must be strictly increasing, got {arr}")
+        if arr[0] < 0 or arr[-1] > t_final * (1 + 1e-12):
+            raise ValueError(f"save_at must lie in [0, t_final = {t_final}], got {arr}")
+        save_at = np.minimum(arr, t_final)
+    leaves = jax.tree_util.tree_leaves(scene)
+    if all(not isinstance(x, jax.core.Tracer) for x in leaves):
+        validate_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
+    return t_final, dt, save_at, outputs
+
+
+def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quadrature="exact",
+             outputs=OUTPUTS):
+    """Simulate the granular flow with memory effects.
+
+    One step from t_n to t_{n+1} = t_n + h: free flight with f frozen at X_n, then the
+    mass-weighted projection onto K̃ (ρ ≤ ρ*):
+
+    - ``memory="adhesion"`` (default; the paper's printed four-phase solution):
+      ``X^{n+1} = P(X^n + ∫ U_free ds)``, U = tangent-cone projection of U_free, Γ ≤ 0.
+    - ``memory="lagrangian"`` (the paper's definition ``X_t = P(X0 + ∫_0^t U_free ds)``):
+      the free path is projected as a whole; U = pool mean of U_free, and Γ may be > 0.
+
+    ``U_free^{n+1} = U_free^n + ∫ f(s, X_n) ds`` in both. See ``jgranular._forces`` for the
+    quadratures: ``"exact"`` is exact in time for piecewise-constant forces (it makes the
+    equal two-block scene exact to round-off and gives the true ∂X/∂t*), ``"left"`` is the
+    paper's first-order rule (its ∂X/∂t* is identically 0), ``"midpoint"`` is second order.
+
+    Save times are landed on exactly: each interval between two save times is cut into equal
+    steps no longer than ``dt``.
+
+    The whole run is one jit-compiled ``lax.scan`` (compiled once per shape and option set).
+    Differentiable with ``jax.grad``/``jax.vjp`` and ``jax.jvp``/``jax.jacfwd`` w.r.t.
+    ``scene.X0``, ``scene.U0`` and the force's leaves; ``jax.vmap`` over scenes or forces works.
+
+    Args:
+      scene: the initial state (:class:`Scene`).
+      force: a force pytree (:class:`SwitchingForce`, :class:`FunctionForce`, :class:`ZeroForce`).
+      t_final: final time (≥ 0).
+      dt: largest time step (> 0).
+      save_at: increasing save times in [0, t_final]; t = 0 is always saved. None: every step.
+      memory: "adhesion" or "lagrangian".
+      quadrature: "exact", "left" or "midpoint".
+      outputs: the fields to compute; others come back None (a run for X only skips the U and
+        Γ work).
+
+    Returns:
+      :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n].
+
+    >>> import jgranular as jg
+    >>> scene = jg.two_blocks(200)
+    >>> traj = jg.simulate(scene, jg.SwitchingForce(0.5, 1.0), 3.0, 0.01, save_at=[1.0, 3.0])
+    >>> traj.X.shape
+    (3, 200)
+    """
+    t_final, dt, save_at, outputs = _check_args(scene, force, t_final, dt, save_at, memory,
+                                                quadrature, outputs)
+    save, t0, h, slot = time_grid(t_final, dt, save_at)
+    dtype = scene.dtype
+    plan = (jnp.asarray(save, dtype), jnp.asarray(t0, dtype), jnp.asarray(h, dtype),
+            jnp.asarray(slot, jnp.int32))
+    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs)
+
+
+@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs"))
+def _simulate(scene, force, plan, *, memory, quadrature, outputs):
+    save, t0s, hs, slots = plan
+    m, X0, U0, rho_max = scene.m, scene.X0, scene.U0, scene.rho_max
+    T, n = save.shape[0], X0.shape[0]
+    Xt = compressed_map(m, rho_max)
+    S0 = X0 - Xt
+
+    def step(carry, xs):
+        S, S_free, U_free, buf_S, buf_U, buf_start = carry
+        t0, h, slot = xs
+        X = S + Xt
+        dU, dZ = force.step(t0, h, X, U_free, quadrature)
+        if memory == "adhesion":
+            Z = S + h * U_free + dZ
+        else:
+            S_free = S_free + h * U_free + dZ
+            Z = S_free
+        S, ids = isotonic_with_pools(Z, m)
+        U_free = U_free + dU
+        buf_S = lax.dynamic_update_index_in_dim(buf_S, S, slot, 0)
+        buf_U = lax.dynamic_update_index_in_dim(buf_U, U_free, slot, 0)
+        buf_start = lax.dynamic_update_index_in_dim(buf_start, obs.starts_from_ids(ids), slot, 0)
+        return (S, S_free, U_free, buf_S, buf_U, buf_start), None
+
+    # one spare row (index T) absorbs the steps that end on no save time
+    buf_S = jnp.zeros((T + 1, n), S0.dtype).at[0].set(S0)
+    buf_U = jnp.zeros((T + 1, n), S0.dtype).at[0].set(U0)
+    buf_start = jnp.zeros((T + 1, n), bool).at[0].set(obs.contact_starts(S0, m, rho_max))
+    carry = (S0, S0, U0, buf_S, buf_U, buf_start)
+    carry, _ = lax.scan(step, carry, (t0s, hs, slots))
+    S_t, U_free_t, starts_t = carry[3][:T], carry[4][:T], carry[5][:T]
+
+    X_t = S_t + Xt
+    need_U = "U" in outputs or "Gamma" in outputs
+    U_t = G_t = None
+    if need_U:
+        # t = 0: right-limit velocity = tangent-cone projection in both memory models
+        U_first = obs.pool_velocity(U_free_t[0], m, starts_t[0], "adhesion")
+        U_rest = lax.map(lambda a: obs.pool_velocity(a[0], m, a[1], memory),
+                         (U_free_t[1:], starts_t[1:]))
+        U_t = jnp.concatenate([U_first[None], U_rest], axis=0)
+        if "Gamma" in outputs:
+            G_t = jax.vmap(lambda u, uf, s: obs.adhesion_potential(u, uf, m, s))(
+                U_t, U_free_t, starts_t)
+    return Trajectory(
+        t=save,
+        X=X_t if "X" in outputs else None,
+        U=U_t if "U" in outputs else None,
+        U_free=U_free_t if "U_free" in outputs else None,
+        Gamma=G_t,
+    )
+

@@ -1,0 +1,171 @@
+"""Closed-form solutions to test against (numpy float64, whatever JAX's precision).
+
+- :func:`two_blocks`: two equal blocks under the paper's switching force, both memory models,
+  any t* (contact before or after t*, or no contact at all).
+- :func:`heterogeneous`: the paper's variable-ρ* scene and its growing congested zone.
+
+Each returns a :class:`jgranular.Trajectory` of numpy arrays with the fields of a simulation.
+Derivations: the project README ("The model") and ``shared/reference/MODEL.md`` §4.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._simulate import Trajectory
+
+__all__ = ["two_blocks", "heterogeneous", "contact_time", "release_time", "block_gap"]
+
+
+def _free_displacement(alpha, t_star, t):
+    """D(t) and D'(t): free displacement of the left block towards the switch point."""
+    t = np.asarray(t, float)
+    before = t <= t_star
+    D = np.where(before, 0.5 * alpha * t**2, alpha * t_star**2 - 0.5 * alpha * (t - 2 * t_star) ** 2)
+    dD = np.where(before, alpha * t, -alpha * (t - 2 * t_star))
+    if math.isinf(t_star):
+        D, dD = 0.5 * alpha * t**2, alpha * t
+    return D, dD
+
+
+def contact_time(alpha, t_star, gap):
+    """First time the blocks touch: D(t_c) = g/2, or inf when they never do."""
+    if gap <= 0:
+        return 0.0
+    if alpha <= 0:
+        return math.inf
+    t1 = math.sqrt(gap / alpha)
+    if t1 <= t_star:
+        return t1
+    disc = 2 * t_star**2 - gap / alpha
+    return math.inf if disc < 0 else 2 * t_star - math.sqrt(disc)
+
+
+def release_time(alpha, t_star, gap, memory="adhesion"):
+    """When the stuck blocks separate: 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian)."""
+    if math.isinf(contact_time(alpha, t_star, gap)) or math.isinf(t_star):
+        return math.inf
+    if memory == "adhesion":
+        return 2 * t_star
+    return 2 * t_star + math.sqrt(max(2 * t_star**2 - gap / alpha, 0.0))
+
+
+def _blocks(scene, x_switch):
+    X0 = np.asarray(scene.X0, float)
+    m = np.asarray(scene.m, float)
+    left = X0 < x_switch
+    n1 = int(left.sum())
+    if n1 == 0 or n1 == X0.size:
+        raise ValueError("scene must have particles on both sides of the force's switch point")
+    rho = 1.0 if scene.rho_max is None else np.broadcast_to(np.asarray(scene.rho_max, float),
+                                                             X0.shape)
+    width = np.broadcast_to(m / rho, X0.shape)
+
+    def cell(idx):
+        return (X0[idx[1]] - X0[idx[0]]) if len(idx) > 1 else width[idx[0]]
+
+    wl = cell(np.flatnonzero(left)[-2:]) if n1 > 1 else width[n1 - 1]
+    wr = cell(np.flatnonzero(~left)[:2]) if X0.size - n1 > 1 else width[n1]
+    a2, b1 = X0[n1] - wr / 2, X0[n1 - 1] + wl / 2
+    ml, mr = m[:n1].sum(), m[n1:].sum()
+    if abs(ml - mr) > 1e-9 * (ml + mr):
+        raise ValueError(f"the exact solution needs blocks of equal mass, got {ml} and {mr}")
+    if abs(0.5 * (a2 + b1) - x_switch) > 1e-9 * max(1.0, abs(x_switch)):
+        raise ValueError("the gap must be centred on the switch point")
+    return left, a2 - b1, m
+
+
+def block_gap(scene, x_switch=0.0):
+    """The gap g between the two blocks of ``scene`` (cell edge to cell edge)."""
+    return float(_blocks(scene, x_switch)[1])
+
+
+def two_blocks(scene, force, t, *, memory="adhesion"):
+    """Exact solution for two equal blocks under a :class:`~jgranular.SwitchingForce`.
+
+    Free displacement of the left block D(t) = αt²/2 (t ≤ t*), αt*² − α(t − 2t*)²/2 after;
+    σ = +1 on the left block, −1 on the right. Contact at D(t_c) = g/2 (if ever). While
+    stuck U = 0 and Γ = −D'(t)·min(M_i, M − M_i) (M_i: mass up to the right edge of cell i).
+    ``adhesion``: stuck on [t_c, 2t*], then X = X0 + σ(g/2 − α(t − 2t*)²/2).
+    ``lagrangian``: X = X0 + σ·min(D, g/2), released at 2t* + sqrt(2t*² − g/α).
+    At t = t_c, U and Γ jump (the right limit is returned).
+
+    Args:
+      scene: two equal blocks (e.g. from :func:`jgranular.two_blocks`).
+      force: the SwitchingForce (α, t*, x_switch).
+      t: times [T].
+      memory: "adhesion" or "lagrangian".
+
+    >>> import jgranular as jg
+    >>> s = jg.two_blocks(100)
+    >>> ex = jg.exact.two_blocks(s, jg.SwitchingForce(0.5, 1.0), [0.0, 3.0])
+    >>> round(float(ex.X[1, 0] - ex.X[0, 0]), 4)
+    0.1024
+    """
+    if memory not in ("adhesion", "lagrangian"):
+        raise ValueError(f"memory must be 'adhesion' or 'lagrangian', got {memory!r}")
+    alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
+    left, g, m = _blocks(scene, xs)
+    sigma = np.where(left, 1.0, -1.0)
+    X0 = np.asarray(scene.X0, float)
+    t = np.atleast_1d(np.asarray(t, float))
+    D, dD = _free_displacement(alpha, t_star, t)
+    D, dD = D[:, None], dD[:, None]
+    tc = contact_time(alpha, t_star, g)
+    tr = release_time(alpha, t_star, g, memory)
+    tt = t[:, None]
+    stuck = (tt >= tc) & (tt < tr)
+    M = np.cumsum(m)
+    lever = np.minimum(M, M[-1] - M)
+    U_free = sigma * dD
+    if memory == "adhesion":
+        after = sigma * (0.5 * g - 0.5 * alpha * (tt - 2 * t_star) ** 2)
+        disp = np.where(tt < tc, sigma * D, np.where(stuck, sigma * 0.5 * g, after))
+    else:
+        disp = sigma * np.where(tt >= tc, np.minimum(D, 0.5 * g), D)
+    X = X0 + disp
+    U = np.where(stuck, 0.0, U_free)
+    Gamma = np.where(stuck, -dD * lever, 0.0)
+    return Trajectory(t=t, X=X, U=U, U_free=U_free, Gamma=Gamma + 0.0 * X)
+
+
+def _hetero_mass(y):
+    """F(y) = ∫_0^y ρ_0: cumulative mass of the heterogeneous scene at label y."""
+    return 0.8 * (1.2 * y - (0.1 / np.pi) * np.sin(2 * np.pi * (y - 0.5)))
+
+
+def heterogeneous(scene, t, *, alpha=0.5):
+    """Exact solution of the paper's heterogeneous scene (ρ_0 = 0.8ρ*_0 on [0, 1]).
+
+    Force +α for x < ½, −α for x > ½ (use ``SwitchingForce(alpha, inf, x_switch=0.5)``).
+    Since ρ_0/ρ*_0 = 0.8, the labels y (initial positions) with |y − ½| ≤ a, a = min(2.5αt², ½),
+    form the congested zone [½ − 0.8a, ½ + 0.8a], where ρ = ρ*, U = 0 and X = ½ + 0.8(y − ½);
+    the others translate freely, X = y ± αt²/2. Inside the zone
+    Γ = −αt·min(F(y) − F(½ − a), F(½ + a) − F(y)), F the cumulative mass. With α = ½ the zone
+    is [½ − t², ½ + t²], fully congested at t = sqrt(0.4) on [0.1, 0.9].
+
+    Args:
+      scene: from :func:`jgranular.heterogeneous`.
+      t: times [T].
+      alpha: force magnitude (the paper: 0.5).
+    """
+    t = np.atleast_1d(np.asarray(t, float))[:, None]
+    y = np.asarray(scene.X0, float)
+    m = np.asarray(scene.m, float)
+    sigma = np.where(y < 0.5, 1.0, -1.0)
+    # free particles move 0.5·α·t²; a label y joins when its free position meets the zone
+    # edge ½ − 0.8·a: ½ − a + αt²/2 = ½ − 0.8a  ⇒  a = 2.5·αt²
+    a = np.minimum(2.5 * alpha * t**2, 0.5)
+    inside = np.abs(y - 0.5) <= a
+    X = np.where(inside, 0.5 + 0.8 * (y - 0.5), y + sigma * 0.5 * alpha * t**2)
+    U_free = sigma * alpha * t + 0.0 * X
+    U = np.where(inside, 0.0, U_free)
+    M = np.cumsum(m)
+    Gamma = np.where(
+        inside,
+        -alpha * t * np.minimum(M - _hetero_mass(0.5 - a), _hetero_mass(0.5 + a) - M),
+        0.0,
+    )
+    return Trajectory(t=t[:, 0], X=X, U=U, U_free=U_free, Gamma=Gamma)
