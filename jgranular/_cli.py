@@ -1,0 +1,129 @@
+"""Command line: ``jgranular reproduce | simulate | fit | bench``.
+
+Bad arguments exit with code 2 and one line on stderr (no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+
+
+class UsageError(Exception):
+    """A bad argument or input file: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _floats(text):
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def atomic_write(path, write):
+    """Write a file through a temporary file in the same folder and a rename: after an error
+    or Ctrl-C no partial file is left at ``path``. ``write(fileobj)`` writes the content."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def build_parser():
+    p = _Parser(prog="jgranular", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("reproduce", help="write the paper's figures, errors.json and a table")
+    r.add_argument("--out", default="figures", help="output folder (default: figures)")
+    r.add_argument("--n", type=int, default=2000, help="particles in the two-block scene")
+    r.add_argument("--dt", type=float, default=1e-3, help="time step (default 1e-3)")
+    r.add_argument("--n-hetero", type=int, default=1000, help="particles, heterogeneous scene")
+
+    s = sub.add_parser("simulate", help="run one scene and save the trajectory as .npz")
+    s.add_argument("--scene", choices=["two-blocks", "heterogeneous"], default="two-blocks")
+    s.add_argument("--n", type=int, default=None, help="particles (2000 / 1000)")
+    s.add_argument("--dt", type=float, default=1e-3)
+    s.add_argument("--t-final", type=float, default=None, help="(3.0 / 0.8)")
+    s.add_argument("--save-at", type=_floats, default=None, help="e.g. 1,1.5,2,3")
+    s.add_argument("--memory", choices=["adhesion", "lagrangian"], default="adhesion")
+    s.add_argument("--quadrature", choices=["exact", "left", "midpoint"], default="exact")
+    s.add_argument("--alpha", type=float, default=0.5)
+    s.add_argument("--t-star", type=float, default=None, help="(1.0 / inf)")
+    s.add_argument("--x64", action="store_true", help="run in float64")
+    s.add_argument("--out", required=True, help="output FILE.npz")
+
+    f = sub.add_parser("fit", help="fit alpha and t* to an observed trajectory (.npz)")
+    f.add_argument("observed", help="OBSERVED.npz with keys t, X, m, X0 (as written by simulate)")
+    f.add_argument("--particles", default=None, help="comma-separated particle indices")
+    f.add_argument("--init", type=_floats, default=[0.3, 0.7], help="initial alpha,t_star")
+    f.add_argument("--dt", type=float, default=0.01)
+    f.add_argument("--memory", choices=["adhesion", "lagrangian"], default="adhesion")
+    f.add_argument("--method", default="gauss-newton")
+    f.add_argument("--out", default=None, help="write the estimates as JSON here")
+
+    b = sub.add_parser("bench", help="run the benchmarks (from a source checkout)")
+    b.add_argument("name", nargs="?", default="all", help="projection, simulation, ... or all")
+    b.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    return p
+
+
+def main(argv=None):
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command == "reproduce":
+            from ._reproduce import reproduce
+
+            reproduce(args.out, n=args.n, dt=args.dt, n_hetero=args.n_hetero)
+        elif args.command == "simulate":
+            from ._reproduce import simulate_to_file
+
+            simulate_to_file(args)
+        elif args.command == "fit":
+            from .inverse import cli_fit
+
+            cli_fit(args)
+        elif args.command == "bench":
+            _bench(args)
+    except UsageError as e:
+        print(str(e), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jgranular: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+def _bench(args):
+    import runpy
+    from pathlib import Path
+
+    candidates = [Path.cwd() / "benchmarks", Path(__file__).resolve().parents[1] / "benchmarks"]
+    folder = next((c for c in candidates if c.is_dir()), None)
+    if folder is None:
+        raise UsageError("jgranular bench: no benchmarks/ folder (run it from a source checkout)")
+    names = sorted(p.stem[len("bench_"):] for p in folder.glob("bench_*.py"))
+    chosen = names if args.name == "all" else [args.name]
+    for name in chosen:
+        if name not in names:
+            raise UsageError(f"jgranular bench: unknown benchmark {name!r}; have {names}")
+    for name in chosen:
+        sys.argv = [f"bench_{name}.py"] + (["--quick"] if args.quick else [])
+        runpy.run_path(str(folder / f"bench_{name}.py"), run_name="__main__")
