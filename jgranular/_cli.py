@@ -24,7 +24,7 @@ def _floats(text):
     try:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected numbers like 1,1.5, got {text!r}") from None
 
 
 def atomic_write(path, write):

@@ -288,7 +288,8 @@ def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None):
             return np.broadcast_to(np.asarray(v(X0), float), (n,))
         arr = np.asarray(v, float)
         if arr.shape not in ((), (n,)):
-            raise ValueError(f"{name} must be a scalar, a callable or an array [{n}], got {arr.shape}")
+            raise ValueError(
+                f"{name} must be a scalar, a callable or an array [{n}], got shape {arr.shape}")
         return arr
 
     U0 = sample(u0, "u0")

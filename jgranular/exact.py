@@ -23,7 +23,8 @@ def _free_displacement(alpha, t_star, t):
     """D(t) and D'(t): free displacement of the left block towards the switch point."""
     t = np.asarray(t, float)
     before = t <= t_star
-    D = np.where(before, 0.5 * alpha * t**2, alpha * t_star**2 - 0.5 * alpha * (t - 2 * t_star) ** 2)
+    late = alpha * t_star**2 - 0.5 * alpha * (t - 2 * t_star) ** 2
+    D = np.where(before, 0.5 * alpha * t**2, late)
     dD = np.where(before, alpha * t, -alpha * (t - 2 * t_star))
     if math.isinf(t_star):
         D, dD = 0.5 * alpha * t**2, alpha * t

@@ -1,0 +1,154 @@
+"""`jgranular reproduce` (the paper's figures + errors) and `jgranular simulate` (to .npz)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._cli import UsageError, atomic_write
+
+TWO_BLOCK_TIMES = (0.64, 1.0, 1.5, 2.0, 3.0)
+HETERO_TIMES = (0.1, 0.5, 0.8)
+ALPHA, T_STAR = 0.5, 1.0
+
+
+def _enable_x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _errors(traj, ex, jumps=()):
+    """Max-norm errors per saved time; U and Γ are skipped at jump times (only X is defined)."""
+    rows = []
+    for k, t in enumerate(np.asarray(traj.t)):
+        row = {"t": float(t)}
+        for name in ("X", "U", "U_free", "Gamma"):
+            if name != "X" and name != "U_free" and any(abs(t - j) < 1e-12 for j in jumps):
+                row[name] = None
+                continue
+            diff = np.asarray(getattr(traj, name), np.float64)[k] - np.asarray(getattr(ex, name))[k]
+            row[name] = float(np.max(np.abs(diff)))
+        rows.append(row)
+    return rows
+
+
+def _save_png(fig, path):
+    import matplotlib.pyplot as plt
+
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110))
+    plt.close(fig)
+
+
+def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
+    """Write the paper's figures (two blocks, both memory models; heterogeneous scene) as PNG
+    in ``out``, plus ``errors.json``; print a table of errors against the exact solutions.
+    Runs in float64 (this command turns JAX's x64 mode on and says so)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    _enable_x64()
+    import jax.numpy as jnp
+
+    import jgranular as jg
+    from jgranular import plot as jplot
+
+    if n < 2 or n_hetero < 1 or not (dt > 0 and math.isfinite(dt)):
+        raise UsageError("jgranular reproduce: need --n >= 2, --n-hetero >= 1 and --dt > 0")
+    out = Path(out)
+    say = (lambda *a: None) if quiet else print
+    say(f"jgranular reproduce: float64 (x64 enabled by this command), n = {n}, dt = {dt}")
+    report = {"n": n, "dt": dt, "alpha": ALPHA, "t_star": T_STAR, "cases": {}}
+    scene = jg.two_blocks(n)
+    force = jg.SwitchingForce(ALPHA, T_STAR)
+    g = jg.exact.block_gap(scene)
+    t1 = jg.exact.contact_time(ALPHA, T_STAR, g)
+    table = []
+    for memory in ("adhesion", "lagrangian"):
+        start = time.perf_counter()
+        traj = jg.simulate(scene, force, TWO_BLOCK_TIMES[-1], dt, save_at=TWO_BLOCK_TIMES,
+                           memory=memory)
+        traj.X.block_until_ready()
+        wall = time.perf_counter() - start
+        ex = jg.exact.two_blocks(scene, force, traj.t, memory=memory)
+        rows = _errors(traj, ex, jumps=(t1,))
+        release = jg.exact.release_time(ALPHA, T_STAR, g, memory)
+        report["cases"][f"two_blocks_{memory}"] = {
+            "wall_s_with_compile": wall, "release_time_exact": release, "errors": rows}
+        table += [(f"two blocks, {memory}", r) for r in rows]
+        fig = jplot.eulerian_panels(
+            traj, scene, exact=ex, times=TWO_BLOCK_TIMES, xlim=(-1.45, 1.45),
+            notes={t1: "= t1: U, Γ jump\n(exact: right limit)"},
+            title=f"Two blocks, memory = {memory!r} (release at t = {release:.4g}); "
+                  f"n = {n}, dt = {dt}, dashed: exact")
+        _save_png(fig, out / f"two_blocks_{memory}.png")
+
+    hscene = jg.heterogeneous(n_hetero)
+    hforce = jg.SwitchingForce(ALPHA, jnp.inf, x_switch=0.5)
+    start = time.perf_counter()
+    traj = jg.simulate(hscene, hforce, HETERO_TIMES[-1], dt, save_at=HETERO_TIMES)
+    traj.X.block_until_ready()
+    wall = time.perf_counter() - start
+    ex = jg.exact.heterogeneous(hscene, traj.t, alpha=ALPHA)
+    rows = _errors(traj, ex)
+    report["cases"]["heterogeneous"] = {"n": n_hetero, "wall_s_with_compile": wall,
+                                        "errors": rows}
+    table += [("heterogeneous", r) for r in rows]
+    fig = jplot.eulerian_panels(
+        traj, hscene, exact=ex, xlim=(-0.02, 1.02),
+        title=f"Variable maximal density (ρ* dotted), n = {n_hetero}, dt = {dt}; dashed: "
+              "exact congested zone [1/2 − t², 1/2 + t²]")
+    _save_png(fig, out / "heterogeneous.png")
+
+    text = json.dumps(report, indent=2)
+    atomic_write(out / "errors.json", lambda fh: fh.write(text.encode()))
+    say(_format_table(table))
+    say("(U, Γ are not compared at t = t1, where they jump; heterogeneous errors are "
+        "discretisation errors in 1/N.)")
+    say(f"wrote {out}/two_blocks_adhesion.png, two_blocks_lagrangian.png, heterogeneous.png, "
+        "errors.json")
+    return report
+
+
+def _format_table(table):
+    def fmt(v):
+        return "   jump  " if v is None else f"{v:9.2e}"
+
+    lines = [f"{'case':26s} {'t':>6s} {'|X|':>9s} {'|U|':>9s} {'|U_free|':>9s} {'|Gamma|':>9s}"]
+    for case, r in table:
+        lines.append(f"{case:26s} {r['t']:6.3g} " + " ".join(
+            fmt(r[k]) for k in ("X", "U", "U_free", "Gamma")))
+    return "\n".join(lines)
+
+
+def simulate_to_file(args):
+    """`jgranular simulate ... --out FILE.npz`: keys t, X, U, U_free, Gamma, m, X0, rho_max."""
+    if not str(args.out).endswith(".npz"):
+        raise UsageError(f"jgranular simulate: --out must name a .npz file, got {args.out!r}")
+    if args.x64:
+        _enable_x64()
+    import jax.numpy as jnp
+
+    import jgranular as jg
+
+    two = args.scene == "two-blocks"
+    n = args.n if args.n is not None else (2000 if two else 1000)
+    t_final = args.t_final if args.t_final is not None else (3.0 if two else 0.8)
+    t_star = args.t_star if args.t_star is not None else (T_STAR if two else math.inf)
+    try:
+        scene = jg.two_blocks(n) if two else jg.heterogeneous(n)
+        force = jg.SwitchingForce(args.alpha, t_star, x_switch=0.0 if two else 0.5)
+        traj = jg.simulate(scene, force, t_final, args.dt, save_at=args.save_at,
+                           memory=args.memory, quadrature=args.quadrature)
+    except (ValueError, TypeError) as e:
+        raise UsageError(f"jgranular simulate: {e}") from None
+    rho = np.ones(n) if scene.rho_max is None else np.broadcast_to(np.asarray(scene.rho_max), (n,))
+    arrays = {k: np.asarray(getattr(traj, k)) for k in ("t", "X", "U", "U_free", "Gamma")}
+    arrays |= {"m": np.asarray(scene.m), "X0": np.asarray(scene.X0), "rho_max": np.asarray(rho)}
+    atomic_write(args.out, lambda fh: np.savez(fh, **arrays))
+    del jnp
+    print(f"wrote {args.out}: {len(arrays['t'])} frames of {n} particles")
