@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from functools import partial
 
 import jax
@@ -144,7 +145,7 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs)
 
 
 def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quadrature="exact",
-             outputs=OUTPUTS):
+             outputs=OUTPUTS, checkpoint=None, progress=False):
     """Simulate the granular flow with memory effects.
 
     One step from t_n to t_{n+1} = t_n + h: free flight with f frozen at X_n, then the
@@ -177,6 +178,11 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
       quadrature: "exact", "left" or "midpoint".
       outputs: the fields to compute; others come back None (a run for X only skips the U and
         Γ work).
+      checkpoint: memory of reverse-mode gradients. None: store every step (fastest, memory
+        O(K·n) for K steps). True: nested scans with ``jax.checkpoint`` over chunks of
+        ~sqrt(K) steps (memory O(sqrt(K)·n), one extra forward pass). An int: that chunk size.
+        Forward results are identical either way.
+      progress: print the step count to stderr about 20 times during the run (off by default).
 
     Returns:
       :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n].
@@ -193,46 +199,100 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
     dtype = scene.dtype
     plan = (jnp.asarray(save, dtype), jnp.asarray(t0, dtype), jnp.asarray(h, dtype),
             jnp.asarray(slot, jnp.int32))
-    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs)
+    K = len(t0)
+    if checkpoint is None or checkpoint is False:
+        chunk, remat = 1, False
+    elif checkpoint is True:
+        chunk, remat = max(1, math.isqrt(max(K, 1))), True
+    elif isinstance(checkpoint, (int, np.integer)) and checkpoint >= 1:
+        chunk, remat = int(checkpoint), True
+    else:
+        raise ValueError(f"checkpoint must be None, True or a positive int, got {checkpoint!r}")
+    if progress and not remat:
+        chunk = max(1, K // 20)
+    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs,
+                     chunk=min(chunk, max(K, 1)), remat=remat, progress=bool(progress))
 
 
-@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs"))
-def _simulate(scene, force, plan, *, memory, quadrature, outputs):
+@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs", "chunk", "remat",
+                                   "progress"))
+def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat=False,
+              progress=False):
     save, t0s, hs, slots = plan
     m, X0, U0, rho_max = scene.m, scene.X0, scene.U0, scene.rho_max
-    T, n = save.shape[0], X0.shape[0]
+    T, n, K = save.shape[0], X0.shape[0], t0s.shape[0]
     Xt = compressed_map(m, rho_max)
     S0 = X0 - Xt
+    # lagrangian memory with a force blind to positions: the free path needs no projection,
+    # so accumulate it and project only the saved frames
+    direct = memory == "lagrangian" and not force.position_dependent
+    keep_U = any(k in outputs for k in ("U", "U_free", "Gamma"))
+    keep_pools = any(k in outputs for k in ("U", "Gamma")) and not direct
 
-    def step(carry, xs):
-        S, S_free, U_free, buf_S, buf_U, buf_start = carry
-        t0, h, slot = xs
-        X = S + Xt
-        dU, dZ = force.step(t0, h, X, U_free, quadrature)
+    def step(state, xs):
+        S, S_free, U_free = state
+        t0, h = xs
+        dU, dZ = force.step(t0, h, S + Xt, U_free, quadrature)
         if memory == "adhesion":
             Z = S + h * U_free + dZ
         else:
             S_free = S_free + h * U_free + dZ
             Z = S_free
-        S, ids = isotonic_with_pools(Z, m)
+        starts = None
+        if direct:
+            S = S_free
+        else:
+            S, ids = isotonic_with_pools(Z, m)
+            starts = obs.starts_from_ids(ids) if keep_pools else None
         U_free = U_free + dU
-        buf_S = lax.dynamic_update_index_in_dim(buf_S, S, slot, 0)
-        buf_U = lax.dynamic_update_index_in_dim(buf_U, U_free, slot, 0)
-        buf_start = lax.dynamic_update_index_in_dim(buf_start, obs.starts_from_ids(ids), slot, 0)
-        return (S, S_free, U_free, buf_S, buf_U, buf_start), None
+        return (S, S_free, U_free), (S, U_free if keep_U else None, starts)
 
-    # one spare row (index T) absorbs the steps that end on no save time
-    buf_S = jnp.zeros((T + 1, n), S0.dtype).at[0].set(S0)
-    buf_U = jnp.zeros((T + 1, n), S0.dtype).at[0].set(U0)
-    buf_start = jnp.zeros((T + 1, n), bool).at[0].set(obs.contact_starts(S0, m, rho_max))
-    carry = (S0, S0, U0, buf_S, buf_U, buf_start)
-    carry, _ = lax.scan(step, carry, (t0s, hs, slots))
-    S_t, U_free_t, starts_t = carry[3][:T], carry[4][:T], carry[5][:T]
+    def run_chunk(state, xs):
+        return lax.scan(step, state, xs)
 
-    X_t = S_t + Xt
-    need_U = "U" in outputs or "Gamma" in outputs
+    if remat:
+        run_chunk = jax.checkpoint(run_chunk)
+
+    def outer(carry, xs):
+        state, frames = carry
+        index, t0c, hc, slotc = xs
+        state, new = run_chunk(state, (t0c, hc))
+        # rows of steps that end on no save time have slot T and are dropped
+        frames = jax.tree_util.tree_map(lambda f, v: f.at[slotc].set(v, mode="drop"), frames, new)
+        if progress:
+            jax.debug.callback(_report_progress, index, t0c[-1] + hc[-1], K, chunk)
+        return (state, frames), None
+
+    starts0 = obs.contact_starts(S0, m, rho_max)
+    frames = (
+        jnp.zeros((T, n), S0.dtype).at[0].set(S0),
+        jnp.zeros((T, n), S0.dtype).at[0].set(U0) if keep_U else None,
+        jnp.zeros((T, n), bool).at[0].set(starts0) if keep_pools else None,
+    )
+    carry = ((S0, S0, U0), frames)
+    full = (K // chunk) * chunk
+    if full:
+        xs = tuple(a[:full].reshape(K // chunk, chunk) for a in (t0s, hs, slots))
+        carry, _ = lax.scan(outer, carry, (jnp.arange(K // chunk),) + xs)
+    if full < K:
+        carry, _ = outer(carry, (jnp.asarray(K // chunk), t0s[full:], hs[full:], slots[full:]))
+    S_t, U_free_t, starts_t = carry[1]
+    if direct:
+        S_t, ids = jax.vmap(lambda z: isotonic_with_pools(z, m))(S_t)
+        S_t = S_t.at[0].set(S0)
+        starts_t = obs.starts_from_ids(ids).at[0].set(starts0)
+    return _trajectory(save, S_t + Xt, U_free_t, starts_t, m, memory, outputs)
+
+
+def _report_progress(index, t, K, chunk):
+    done = min((int(index) + 1) * chunk, K)
+    print(f"jgranular.simulate: step {done}/{K}, t = {float(t):.6g}", file=sys.stderr, flush=True)
+
+
+def _trajectory(save, X_t, U_free_t, starts_t, m, memory, outputs):
+    """Velocities and adhesion potential of the saved frames, from U_free and the pools."""
     U_t = G_t = None
-    if need_U:
+    if "U" in outputs or "Gamma" in outputs:
         # t = 0: right-limit velocity = tangent-cone projection in both memory models
         U_first = obs.pool_velocity(U_free_t[0], m, starts_t[0], "adhesion")
         U_rest = lax.map(lambda a: obs.pool_velocity(a[0], m, a[1], memory),
@@ -248,4 +308,3 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs):
         U_free=U_free_t if "U_free" in outputs else None,
         Gamma=G_t,
     )
-
