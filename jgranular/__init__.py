@@ -6,6 +6,8 @@ effects (Perrin & Westdickenberg).
 """
 
 from . import exact as exact
+from ._ensemble import batch_mesh as batch_mesh
+from ._ensemble import ensemble as ensemble
 from ._forces import FunctionForce as FunctionForce
 from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
