@@ -1,0 +1,85 @@
+"""Ensemble throughput: one device (plain vmap) vs the batch sharded over two CPU devices.
+
+Runs itself in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` so that
+both variants see the same two-device process; B members (SwitchingForce parameters drawn
+around the paper's), two equal blocks, N = 200, dt = 0.01, T = 3, float64.
+
+    python benchmarks/bench_ensemble.py [--quick]    # or: jgranular bench ensemble
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _worker(B, n, repeat):
+    import statistics
+    import time
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # user code: float64 on purpose
+    import jax.numpy as jnp
+
+    import jgranular as jg
+
+    scene = jg.two_blocks(n)
+    key = jax.random.PRNGKey(0)
+    ka, kt = jax.random.split(key)
+    forces = jg.SwitchingForce(0.5 + 0.05 * jax.random.normal(ka, (B,)),
+                               1.0 + 0.05 * jax.random.normal(kt, (B,)), jnp.zeros(B))
+
+    def fn(f):
+        return jg.simulate(scene, f, 3.0, 0.01, save_at=[1.0, 2.0, 3.0], outputs=("X",)).X
+
+    out = {}
+    for label, mesh in (("vmap, 1 device", None), ("shard_map, 2 devices", "auto")):
+        jax.block_until_ready(jg.ensemble(fn, forces, mesh=mesh))
+        times = []
+        for _ in range(repeat):
+            start = time.perf_counter()
+            jax.block_until_ready(jg.ensemble(fn, forces, mesh=mesh))
+            times.append(time.perf_counter() - start)
+        out[label] = statistics.median(times)
+    print(json.dumps(out))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--worker", nargs=3, type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        return _worker(*args.worker)
+    sizes = [16] if args.quick else [16, 64, 256]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    rows = []
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+          "two equal blocks, N = 200, 300 steps, float64")
+    print(f"{'B':>5s} {'vmap 1 dev s':>13s} {'shard 2 dev s':>14s} {'speed-up':>9s} "
+          f"{'members/s (2 dev)':>18s}")
+    for B in sizes:
+        res = subprocess.run([sys.executable, __file__, "--worker", str(B), "200", "3"],
+                             env=env, capture_output=True, text=True, check=True)
+        t = json.loads(res.stdout.strip().splitlines()[-1])
+        one, two = t["vmap, 1 device"], t["shard_map, 2 devices"]
+        rows.append({"B": B, "vmap_1_device_s": one, "shard_map_2_devices_s": two,
+                     "speedup": one / two})
+        print(f"{B:5d} {one:13.3f} {two:14.3f} {one / two:9.2f} {B / two:18.1f}")
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / ("ensemble_quick.json" if args.quick else "ensemble.json")
+    path.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
+                                "cores": os.cpu_count(), "rows": rows}, indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
