@@ -30,10 +30,17 @@ def _segment_sum(x, ids):
 
 
 def block_mean(y, w, ids):
-    """Weighted mean of ``y`` over each pool, gathered back to the elements. [n] → [n]."""
+    """Weighted mean of ``y`` over each pool, gathered back to the elements. [n] → [n].
+
+    Computed about the value at each pool's first element, so that round-off is relative
+    to the spread inside the pool rather than to its magnitude (float32 pools of ~1e3 equal
+    values stay exactly equal).
+    """
+    first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
+    ref = _segment_sum(jnp.where(first, y, jnp.zeros_like(y)), ids)[ids]
     W = _segment_sum(w, ids)
     W = jnp.where(W > 0, W, jnp.ones_like(W))
-    return (_segment_sum(w * y, ids) / W)[ids]
+    return ref + (_segment_sum(w * (y - ref), ids) / W)[ids]
 
 
 @jax.custom_jvp

@@ -281,7 +281,7 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
         S_t, ids = jax.vmap(lambda z: isotonic_with_pools(z, m))(S_t)
         S_t = S_t.at[0].set(S0)
         starts_t = obs.starts_from_ids(ids).at[0].set(starts0)
-    return _trajectory(save, S_t + Xt, U_free_t, starts_t, m, memory, outputs)
+    return _trajectory(save, S_t + Xt[None], U_free_t, starts_t, m, memory, outputs)
 
 
 def _report_progress(index, t, K, chunk):
