@@ -37,14 +37,18 @@ def contact_starts(S, m, rho_max=None):
 
 
 def _segmented_cumsum(x, starts):
-    """Cumulative sum along the last axis that restarts at every True in ``starts``."""
+    """Cumulative sum of a [n] vector that restarts at every True in ``starts``.
 
-    def combine(a, b):
-        va, fa = a
-        vb, fb = b
-        return jnp.where(fb, vb, va + vb), fa | fb
+    A sequential scan over the elements: exact restarts, and under ``vmap`` (over frames or
+    ensembles) each iteration is one vector operation across the batch.
+    """
 
-    return lax.associative_scan(combine, (x, starts), axis=x.ndim - 1)[0]
+    def body(acc, xs):
+        xi, si = xs
+        acc = jnp.where(si, xi, acc + xi)
+        return acc, acc
+
+    return lax.scan(body, jnp.zeros((), x.dtype), (x, starts))[1]
 
 
 def pool_velocity(U_free, m, starts, memory):
@@ -60,14 +64,15 @@ def pool_velocity(U_free, m, starts, memory):
         U = isotonic_with_pools(U_free, m, starts)[0]
     else:
         U = block_mean(U_free, m, ids)
-    return jnp.where(congested(ids), U, U_free)
+    return jnp.where(congested(starts), U, U_free)
 
 
-def congested(ids):
-    """True for particles whose pool holds more than one particle."""
-    size = jax.ops.segment_sum(jnp.ones_like(ids), ids, num_segments=ids.shape[-1],
-                               indices_are_sorted=True)
-    return size[ids] > 1
+def congested(starts):
+    """True for particles whose pool holds more than one particle, from the pool-start flags
+    (no scatter, no cumsum: a particle is alone iff it and its right neighbour both start a
+    pool)."""
+    nxt = jnp.concatenate([starts[..., 1:], jnp.ones(starts.shape[:-1] + (1,), bool)], axis=-1)
+    return ~(starts & nxt)
 
 
 def adhesion_potential(U, U_free, m, starts):
@@ -77,7 +82,7 @@ def adhesion_potential(U, U_free, m, starts):
     the next); Γ is exactly 0 off congested pools.
     """
     G = _segmented_cumsum(m * (U - U_free), starts)
-    return jnp.where(congested(ids_from_starts(starts)), G, jnp.zeros_like(G))
+    return jnp.where(congested(starts), G, jnp.zeros_like(G))
 
 
 class EulerianFields(NamedTuple):

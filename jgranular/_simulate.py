@@ -220,7 +220,7 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
               progress=False):
     save, t0s, hs, slots = plan
     m, X0, U0, rho_max = scene.m, scene.X0, scene.U0, scene.rho_max
-    T, n, K = save.shape[0], X0.shape[0], t0s.shape[0]
+    T, K = save.shape[0], t0s.shape[0]
     Xt = compressed_map(m, rho_max)
     S0 = X0 - Xt
     # lagrangian memory with a force blind to positions: the free path needs no projection,
@@ -253,29 +253,40 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
     if remat:
         run_chunk = jax.checkpoint(run_chunk)
 
+    # every step saved (T = K + 1): frames come straight out of the scan; otherwise they are
+    # written into [T, n] buffers, the rows of steps that end on no save time (slot T) dropped
+    every_step = T == K + 1
+
     def outer(carry, xs):
         state, frames = carry
         index, t0c, hc, slotc = xs
         state, new = run_chunk(state, (t0c, hc))
-        # rows of steps that end on no save time have slot T and are dropped
-        frames = jax.tree_util.tree_map(lambda f, v: f.at[slotc].set(v, mode="drop"), frames, new)
+        if not every_step:
+            frames = jax.tree_util.tree_map(lambda f, v: f.at[slotc].set(v, mode="drop"),
+                                            frames, new)
         if progress:
             jax.debug.callback(_report_progress, index, t0c[-1] + hc[-1], K, chunk)
-        return (state, frames), None
+        return (state, frames), (new if every_step else None)
 
     starts0 = obs.contact_starts(S0, m, rho_max)
-    frames = (
-        jnp.zeros((T, n), S0.dtype).at[0].set(S0),
-        jnp.zeros((T, n), S0.dtype).at[0].set(U0) if keep_U else None,
-        jnp.zeros((T, n), bool).at[0].set(starts0) if keep_pools else None,
-    )
+    first = (S0, U0 if keep_U else None, starts0 if keep_pools else None)
+    if every_step:
+        frames = None
+    else:
+        frames = jax.tree_util.tree_map(
+            lambda f: jnp.zeros((T,) + f.shape, f.dtype).at[0].set(f), first)
     carry = ((S0, S0, U0), frames)
+    pieces = [jax.tree_util.tree_map(lambda f: f[None], first)]
     full = (K // chunk) * chunk
     if full:
         xs = tuple(a[:full].reshape(K // chunk, chunk) for a in (t0s, hs, slots))
-        carry, _ = lax.scan(outer, carry, (jnp.arange(K // chunk),) + xs)
+        carry, ys = lax.scan(outer, carry, (jnp.arange(K // chunk),) + xs)
+        pieces.append(jax.tree_util.tree_map(lambda y: y.reshape((full,) + y.shape[2:]), ys))
     if full < K:
-        carry, _ = outer(carry, (jnp.asarray(K // chunk), t0s[full:], hs[full:], slots[full:]))
+        carry, ys = outer(carry, (jnp.asarray(K // chunk), t0s[full:], hs[full:], slots[full:]))
+        pieces.append(ys)
+    if every_step:
+        carry = (carry[0], jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *pieces))
     S_t, U_free_t, starts_t = carry[1]
     if direct:
         S_t, ids = jax.vmap(lambda z: isotonic_with_pools(z, m))(S_t)
