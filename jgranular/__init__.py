@@ -20,5 +20,8 @@ from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
+from .inverse import FitResult as FitResult
+from .inverse import fit as fit
+from .inverse import loss_landscape as loss_landscape
 
 __version__ = "0.1.0"

@@ -75,7 +75,10 @@ def build_parser():
     f.add_argument("--init", type=_floats, default=[0.3, 0.7], help="initial alpha,t_star")
     f.add_argument("--dt", type=float, default=0.01)
     f.add_argument("--memory", choices=["adhesion", "lagrangian"], default="adhesion")
-    f.add_argument("--method", default="gauss-newton")
+    f.add_argument("--x-switch", type=float, default=0.0,
+                   help="the force's switch point (held fixed, default 0)")
+    f.add_argument("--method", default="gauss-newton",
+                   help="gauss-newton, levenberg-marquardt, lbfgs or adam")
     f.add_argument("--out", default=None, help="write the estimates as JSON here")
 
     b = sub.add_parser("bench", help="run the benchmarks (from a source checkout)")
