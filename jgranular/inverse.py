@@ -272,7 +272,7 @@ def _fit_starts(theta0s, data, *, spec, method, maxiter, xtol, start_batch):
     init, step = _solver(method, fun, loss_fun)
     thetas, ks, conv, hists = lax.map(
         lambda th: _iterate(th, init, step, loss_fun, maxiter, xtol), theta0s,
-        batch_size=None if start_batch == 1 else start_batch)  # 1: no vmap at all
+        batch_size=None if start_batch == 1 else start_batch)  # None: a plain scan, no vmap
     final = hists[jnp.arange(ks.shape[0]), ks, -1]
     best = jnp.argmin(jnp.where(jnp.isfinite(final), final, jnp.inf))
     r, J = _value_and_jacfwd(fun, thetas[best])
@@ -475,9 +475,10 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
         factor in [1/start_spread, start_spread].
       seed: seed of the random starts.
       start_batch: starts run ``start_batch`` at a time under ``vmap`` (``lax.map``'s
-        ``batch_size``); None: all at once. With the current ``while_loop`` PAV a batch of
-        starts costs about as many sequential runs as its size times 10–20 (vmap masks the
-        whole loop state), so the default runs them one after another.
+        ``batch_size``); None: all at once. The default 1 runs them one after another: under
+        ``vmap`` the current ``while_loop`` PAV masks its whole state every iteration, and
+        4 starts took 15 s instead of 1 s (N = 200, Levenberg–Marquardt). Raise it once a
+        batched PAV kernel lands.
       maxiter: most solver steps per start; None: 50 (Gauss–Newton, Levenberg–Marquardt),
         100 (L-BFGS), 500 (Adam, or any method object).
       xtol: stop when no θ coordinate of the proposed step exceeds it.
@@ -507,8 +508,8 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
     start_spread = _check_positive(start_spread, "start_spread")
     if start_spread < 1:
         raise ValueError(f"start_spread must be >= 1, got {start_spread}")
-    if start_batch is not None:
-        start_batch = _check_positive(start_batch, "start_batch", integer=True)
+    start_batch = n_starts if start_batch is None else min(
+        _check_positive(start_batch, "start_batch", integer=True), n_starts)
     xtol = _check_positive(xtol, "xtol")
     method = _method_key(method)
     if maxiter is None:

@@ -132,11 +132,12 @@ def test_multistart_from_a_bad_guess(scene, clean):
 
 
 @pytest.mark.slow
-def test_multistart_vmap_equals_sequential(scene, clean):
-    X = clean + SIGMA * np.random.default_rng(4).standard_normal(clean.shape)
+def test_multistart_vmap_equals_sequential():
+    small = jg.two_blocks(20)  # vmap of the while_loop PAV costs O(n²) per projection
+    X = _observe(small, jg.SwitchingForce(*TRUTH), 4)
     kw = dict(method="levenberg-marquardt", n_starts=3, start_spread=2.0)
-    a = jg.fit(scene, jg.SwitchingForce(*START), T_OBS, X, start_batch=1, **kw)
-    b = jg.fit(scene, jg.SwitchingForce(*START), T_OBS, X, start_batch=None, **kw)
+    a = jg.fit(small, jg.SwitchingForce(*START), T_OBS, X, start_batch=1, **kw)
+    b = jg.fit(small, jg.SwitchingForce(*START), T_OBS, X, start_batch=None, **kw)
     np.testing.assert_allclose(float(a.force.alpha), float(b.force.alpha), rtol=1e-9)
     assert a.n_iter == b.n_iter
 
