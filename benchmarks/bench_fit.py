@@ -1,0 +1,194 @@
+"""Fitting (α, t*) to noisy positions: the issue's target case, every method.
+
+Two equal blocks, N = 200, dt = 0.01, positions of all particles at 30 times in [0.1, 3],
+σ = 1e-3; start (α, t*) = (0.3, 0.7), truth (0.5, 1.0). For each method: estimates, errors,
+|estimate − truth| / stderr, iterations, wall time with the compilation separated from the
+run (the first call compiles and runs; identical later calls only run: best of 3). Then the
+cost of one loss + gradient (reverse mode) and one loss + Jacobian (forward mode) relative to
+one forward simulation, multi-start sequential vs vmap, and the model error of an off-grid t*.
+
+    python benchmarks/bench_fit.py [--quick]
+
+writes benchmarks/results/fit.json (fit.quick.json with --quick). The machine is shared:
+the load average is recorded with the numbers.
+"""
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jgranular as jg  # noqa: E402
+from jgranular._cli import atomic_write  # noqa: E402
+
+TRUTH = {"alpha": 0.5, "t_star": 1.0}
+START = (0.3, 0.7)
+SIGMA = 1e-3
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t
+
+
+def _first_and_best(fn, repeats):
+    """(output, seconds of the first call (compile + run), best of ``repeats`` later calls).
+
+    Best, not median: the machine is shared, and other jobs only ever add time."""
+    out, first = _timed(fn)
+    return out, first, min(_timed(fn)[1] for _ in range(repeats))
+
+
+def _summary(res, truth):
+    row = {"n_iter": res.n_iter, "converged": res.converged, "loss": float(res.loss)}
+    for name, true in truth.items():
+        est, se = float(getattr(res.force, name)), float(getattr(res.stderr, name))
+        row[name] = {"estimate": est, "stderr": se, "error_pct": 100 * (est - true) / true,
+                     "z": abs(est - true) / se}
+    return row
+
+
+def bench_methods(scene, t_obs, X_obs, methods, repeats):
+    rows = {}
+    for method in methods:
+        def run(method=method):
+            return jg.fit(scene, jg.SwitchingForce(*START), t_obs, X_obs, method=method)
+
+        res, first, best = _first_and_best(run, repeats)
+        rows[method] = {**_summary(res, TRUTH), "compile_s": first - best, "run_s": best,
+                        "first_call_s": first}
+    return rows
+
+
+def bench_costs(scene, t_obs, X_obs, repeats):
+    """Seconds of one simulation, loss + gradient (reverse), loss + Jacobian (forward)."""
+    t_final = float(t_obs[-1])
+
+    def positions(p):
+        force = jg.SwitchingForce(p[0], p[1])
+        return jg.simulate(scene, force, t_final, 0.01, save_at=t_obs, outputs=("X",)).X[1:]
+
+    def loss(p):
+        return jnp.mean(jnp.square(positions(p) - X_obs))
+
+    def residuals(p):
+        r = (positions(p) - X_obs).ravel()
+        return r, r
+
+    p = jnp.array(START)
+    fns = {
+        "simulation": jax.jit(positions),
+        "loss+gradient (reverse)": jax.jit(jax.value_and_grad(loss)),
+        "loss+Jacobian (forward)": jax.jit(jax.jacfwd(residuals, has_aux=True)),
+    }
+    secs = {k: _first_and_best(lambda f=f: f(p), repeats)[2] for k, f in fns.items()}
+    return {k: {"s": v, "relative": v / secs["simulation"]} for k, v in secs.items()}
+
+
+def bench_multistart(scene, t_obs, X_obs, n_starts, repeats):
+    out = {}
+    for label, batch in (("sequential (start_batch=1)", 1), ("vmap (start_batch=None)", None)):
+        def run(batch=batch):
+            return jg.fit(scene, jg.SwitchingForce(*START), t_obs, X_obs,
+                          method="levenberg-marquardt", n_starts=n_starts, start_batch=batch)
+
+        res, first, best = _first_and_best(run, repeats)
+        out[label] = {"n_starts": n_starts, "compile_s": first - best, "run_s": best,
+                      "alpha": float(res.force.alpha), "t_star": float(res.force.t_star)}
+    return out
+
+
+def bench_model_error(scene, t_obs, noise, t_star):
+    """Fit the same noise added to the exact solution and to the simulation (both at the
+    truth α = 0.5, t* = ``t_star``): the difference of the estimates is the bias that the
+    scheme's model error (the step straddling 2t*) puts into the fit, in standard errors."""
+    force = jg.SwitchingForce(TRUTH["alpha"], t_star)
+    exact = np.asarray(jg.exact.two_blocks(scene, force, t_obs).X)
+    sim = np.asarray(jg.simulate(scene, force, float(t_obs[-1]), 0.01, save_at=t_obs,
+                                 outputs=("X",)).X[1:])
+    fits = {k: jg.fit(scene, jg.SwitchingForce(*START), t_obs, X + noise,
+                      method="levenberg-marquardt") for k, X in (("exact", exact), ("sim", sim))}
+    bias = {}
+    for name in TRUTH:
+        a, b = (float(getattr(fits[k].force, name)) for k in ("exact", "sim"))
+        se = float(getattr(fits["sim"].stderr, name))
+        bias[name] = {"bias": a - b, "over_stderr": (a - b) / se}
+    return {"true_t_star": t_star, "max_position_error": float(np.max(np.abs(sim - exact))),
+            "bias": bias}
+
+
+def _table(methods, costs, multistart, model):
+    lines = [f"{'method':21s} {'alpha':>9s} {'err%':>7s} {'|z|':>5s} {'t_star':>9s} {'err%':>7s} "
+             f"{'|z|':>5s} {'iters':>5s} {'conv':>5s} {'compile s':>9s} {'run s':>7s}"]
+    for m, r in methods.items():
+        a, t = r["alpha"], r["t_star"]
+        lines.append(
+            f"{m:21s} {a['estimate']:9.6f} {a['error_pct']:7.3f} {a['z']:5.2f} "
+            f"{t['estimate']:9.6f} {t['error_pct']:7.3f} {t['z']:5.2f} {r['n_iter']:5d} "
+            f"{str(r['converged']):>5s} {r['compile_s']:9.2f} {r['run_s']:7.3f}")
+    lines.append("")
+    for k, v in costs.items():
+        lines.append(f"{k:26s} {1e3 * v['s']:8.2f} ms  ({v['relative']:.2f}x a simulation)")
+    lines.append("")
+    for k, v in multistart.items():
+        lines.append(f"LM, {v['n_starts']} starts, {k:27s} compile {v['compile_s']:6.2f} s, "
+                     f"run {v['run_s']:6.3f} s")
+    lines.append("")
+    for v in model:
+        a, t = v["bias"]["alpha"], v["bias"]["t_star"]
+        lines.append(
+            f"model error, true t* = {v['true_t_star']}: max |X_sim - X_exact| = "
+            f"{v['max_position_error']:.1e}; fit bias alpha {a['bias']:+.1e} "
+            f"({a['over_stderr']:+.3f} se), t* {t['bias']:+.1e} ({t['over_stderr']:+.3f} se)")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="N = 50, LM and GN only")
+    args = parser.parse_args(argv)
+    n = 50 if args.quick else 200
+    methods = (("levenberg-marquardt", "gauss-newton") if args.quick else jg.inverse.METHODS)
+
+    load0 = os.getloadavg()
+    scene = jg.two_blocks(n)
+    t_obs = np.linspace(0.1, 3.0, 30)
+    X = np.asarray(jg.simulate(scene, jg.SwitchingForce(*TRUTH.values()), 3.0, 0.01,
+                               save_at=t_obs, outputs=("X",)).X[1:])
+    noise = SIGMA * np.random.default_rng(0).standard_normal(X.shape)
+    X_obs = X + noise
+
+    repeats = 2 if args.quick else 3
+    rows = bench_methods(scene, t_obs, X_obs, methods, repeats)
+    costs = bench_costs(scene, t_obs, X_obs, repeats=5 if args.quick else 30)
+    multistart = bench_multistart(scene, t_obs, X_obs, n_starts=4, repeats=1)
+    model = [bench_model_error(scene, t_obs, noise, t_star) for t_star in (1.0, 1.0037)]
+
+    print(f"fit: two equal blocks, N = {n}, dt = 0.01, 30 times in [0.1, 3], sigma = {SIGMA}, "
+          f"start {START}, truth {tuple(TRUTH.values())}")
+    print(_table(rows, costs, multistart, model))
+    result = {
+        "case": {"n": n, "dt": 0.01, "t_obs": t_obs.tolist(), "sigma": SIGMA, "start": START,
+                 "truth": TRUTH, "noise_seed": 0},
+        "methods": rows, "costs": costs, "multistart": multistart, "model_error": model,
+        "env": {"jax": jax.__version__, "cpus": os.cpu_count(), "platform": platform.platform(),
+                "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+    }
+    out = Path(__file__).parent / "results" / ("fit.quick.json" if args.quick else "fit.json")
+    atomic_write(out, lambda fh: fh.write(json.dumps(result, indent=2).encode()))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
