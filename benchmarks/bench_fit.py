@@ -5,7 +5,8 @@ Two equal blocks, N = 200, dt = 0.01, positions of all particles at 30 times in 
 |estimate − truth| / stderr, iterations, wall time with the compilation separated from the
 run (the first call compiles and runs; identical later calls only run: best of 3). Then the
 cost of one loss + gradient (reverse mode) and one loss + Jacobian (forward mode) relative to
-one forward simulation, multi-start sequential vs vmap, and the model error of an off-grid t*.
+one forward simulation, multi-start sequential vs vmap, the basin of attraction of single
+starts on a grid, and the model error of an off-grid t*.
 
     python benchmarks/bench_fit.py [--quick]
 
@@ -109,6 +110,27 @@ def bench_multistart(scene, t_obs, X_obs, n_starts, repeats):
     return out
 
 
+def bench_basin(scene, t_obs, X_obs, methods, alphas=(0.1, 0.2, 0.3, 0.7, 1.0, 2.0),
+                t_stars=(0.3, 0.5, 0.7, 1.5, 2.5)):
+    """Fraction of single starts on a grid that reach the estimate (|Δα| < 1%, |Δt*| < 1%).
+
+    Starts with t* ≥ 1.5 put the release 2t* after the last observation (t = 3): the loss is
+    flat in t* there and every method stops where it started."""
+    out = {}
+    for method in methods:
+        ok = []
+        for a in alphas:
+            for s in t_stars:
+                res = jg.fit(scene, jg.SwitchingForce(a, s), t_obs, X_obs, method=method)
+                ok.append(bool(abs(float(res.force.alpha) - TRUTH["alpha"]) < 0.005
+                               and abs(float(res.force.t_star) - TRUTH["t_star"]) < 0.01))
+        ok = np.array(ok).reshape(len(alphas), len(t_stars))
+        out[method] = {"success": int(ok.sum()), "starts": ok.size,
+                       "success_with_2t*<3": int(ok[:, np.array(t_stars) < 1.5].sum()),
+                       "starts_with_2t*<3": int(ok[:, np.array(t_stars) < 1.5].size)}
+    return out
+
+
 def bench_model_error(scene, t_obs, noise, t_star):
     """Fit the same noise added to the exact solution and to the simulation (both at the
     truth α = 0.5, t* = ``t_star``): the difference of the estimates is the bias that the
@@ -128,7 +150,7 @@ def bench_model_error(scene, t_obs, noise, t_star):
             "bias": bias}
 
 
-def _table(methods, costs, multistart, model):
+def _table(methods, costs, multistart, basin, model):
     lines = [f"{'method':21s} {'alpha':>9s} {'err%':>7s} {'|z|':>5s} {'t_star':>9s} {'err%':>7s} "
              f"{'|z|':>5s} {'iters':>5s} {'conv':>5s} {'compile s':>9s} {'run s':>7s}"]
     for m, r in methods.items():
@@ -144,6 +166,10 @@ def _table(methods, costs, multistart, model):
     for k, v in multistart.items():
         lines.append(f"LM, {v['n_starts']} starts, {k:27s} compile {v['compile_s']:6.2f} s, "
                      f"run {v['run_s']:6.3f} s")
+    lines.append("")
+    for k, v in basin.items():
+        lines.append(f"{k:21s} reaches the estimate from {v['success']}/{v['starts']} grid "
+                     f"starts ({v['success_with_2t*<3']}/{v['starts_with_2t*<3']} with 2t* < 3)")
     lines.append("")
     for v in model:
         a, t = v["bias"]["alpha"], v["bias"]["t_star"]
@@ -173,15 +199,17 @@ def main(argv=None):
     rows = bench_methods(scene, t_obs, X_obs, methods, repeats)
     costs = bench_costs(scene, t_obs, X_obs, repeats=5 if args.quick else 30)
     multistart = bench_multistart(scene, t_obs, X_obs, n_starts=4, repeats=1)
+    basin = {} if args.quick else bench_basin(scene, t_obs, X_obs, methods[:3])
     model = [bench_model_error(scene, t_obs, noise, t_star) for t_star in (1.0, 1.0037)]
 
     print(f"fit: two equal blocks, N = {n}, dt = 0.01, 30 times in [0.1, 3], sigma = {SIGMA}, "
           f"start {START}, truth {tuple(TRUTH.values())}")
-    print(_table(rows, costs, multistart, model))
+    print(_table(rows, costs, multistart, basin, model))
     result = {
         "case": {"n": n, "dt": 0.01, "t_obs": t_obs.tolist(), "sigma": SIGMA, "start": START,
                  "truth": TRUTH, "noise_seed": 0},
-        "methods": rows, "costs": costs, "multistart": multistart, "model_error": model,
+        "methods": rows, "costs": costs, "multistart": multistart, "basin": basin,
+        "model_error": model,
         "env": {"jax": jax.__version__, "cpus": os.cpu_count(), "platform": platform.platform(),
                 "loadavg_start": load0, "loadavg_end": os.getloadavg()},
     }

@@ -73,7 +73,9 @@ class FitResult(NamedTuple):
       loss: mean squared residual RSS / n_obs at the estimate (≈ σ² for a good fit).
       n_iter: solver steps taken by the best start.
       converged: whether the best start stopped on ``xtol`` (not on ``maxiter`` or a
-        non-finite iterate).
+        non-finite iterate) at a point where the Jacobian has full rank (cond ≤ 1/sqrt(eps)).
+        A start on a plateau of the loss stops with False: from t* ≥ t_obs[-1]/2 the release
+        at 2t* is not observed, ∂X/∂t* = 0 and t* stays where it started (use n_starts).
       history: ``{"loss": [n_iter + 1], name: [n_iter + 1] for each fitted parameter}``, the
         iterates of the best start (natural parameters, not θ).
       scene: the scene with the fitted initial data (the input scene if none was fitted).
@@ -180,15 +182,14 @@ def _import_jaxopt():
 def _named_method(name):
     import optax
 
-    jaxopt = _import_jaxopt()
-
-    if name == "gauss-newton":
-        return jaxopt.GaussNewton
-    if name == "levenberg-marquardt":
-        return partial(jaxopt.LevenbergMarquardt, materialize_jac=True, solver="cholesky")
     if name == "lbfgs":
         return optax.lbfgs()
-    return optax.adam(_ADAM_LEARNING_RATE)
+    if name == "adam":
+        return optax.adam(_ADAM_LEARNING_RATE)
+    jaxopt = _import_jaxopt()
+    if name == "gauss-newton":
+        return jaxopt.GaussNewton
+    return partial(jaxopt.LevenbergMarquardt, materialize_jac=True, solver="cholesky")
 
 
 def _solver(method, residual_fun, loss_fun):
@@ -554,6 +555,10 @@ def _result(spec, data, theta, k, converged, hist, r, J):
     names, dtype = spec.names, data.scene.dtype
     theta = np.asarray(theta, np.float64)
     se = dict(zip(names, _standard_errors(theta, r, J, names), strict=True))
+    # a flat direction (e.g. t* while the release 2t* lies after the last observation) stops
+    # every solver: a stationary point, but not an estimate
+    converged = converged and bool(np.linalg.cond(np.asarray(J)) <= 1 / np.sqrt(
+        np.finfo(dtype).eps))
     force, scene = _model(_natural(jnp.asarray(theta, dtype), names), data)
     hist = np.asarray(hist[: k + 1])
     values = {n: np.exp(hist[:, i]) if n in _LOG_PARAMS else hist[:, i]

@@ -126,6 +126,9 @@ def test_method_objects(scene, clean):
 
 def test_multistart_from_a_bad_guess(scene, clean):
     X = clean + SIGMA * np.random.default_rng(4).standard_normal(clean.shape)
+    # 2t* = 6 > t_obs[-1]: the release is not observed, ∂X/∂t* = 0, t* cannot move
+    stuck = jg.fit(scene, jg.SwitchingForce(0.1, 3.0), T_OBS, X, method="levenberg-marquardt")
+    assert not stuck.converged and float(stuck.force.t_star) == pytest.approx(3.0)
     res = jg.fit(scene, jg.SwitchingForce(0.1, 3.0), T_OBS, X, method="levenberg-marquardt",
                  n_starts=4, start_spread=4.0, seed=0)
     _check_recovery(res)
@@ -227,8 +230,9 @@ def test_loss_landscape(scene, clean):
 
 
 def _write_observed(path, scene, force, t):
-    """An .npz laid out like `jgranular simulate --out` writes it."""
-    tr = jg.simulate(scene, force, t[-1], 0.01, save_at=t)
+    """An .npz laid out like `jgranular simulate --out` writes it (from the exact solution,
+    which the simulator matches to round-off here: no compilation needed)."""
+    tr = jg.exact.two_blocks(scene, force, t)
     noise = SIGMA * np.random.default_rng(7).standard_normal(tr.X.shape)
     np.savez(path, t=np.asarray(tr.t), X=np.asarray(tr.X) + noise, U=np.asarray(tr.U),
              U_free=np.asarray(tr.U_free), Gamma=np.asarray(tr.Gamma), m=np.asarray(scene.m),
@@ -264,8 +268,9 @@ def test_cli_bad_files(tmp_path, scene, capsys):
         assert main(["fit", str(path)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "jgranular fit" in err, err
-    good = tmp_path / "good.npz"
-    _write_observed(good, scene, jg.SwitchingForce(*TRUTH), np.array([0.0, 1.0, 3.0]))
+    good = tmp_path / "good.npz"  # a well-formed file; the arguments are what is wrong
+    np.savez(good, t=np.array([0.0, 3.0]), X=np.stack([scene.X0, scene.X0]), m=scene.m,
+             X0=scene.X0)
     for extra in (["--particles", "a,b"], ["--particles", "0,1000"], ["--init", "0.3"],
                   ["--method", "simplex"]):
         assert main(["fit", str(good), *extra]) == 2
