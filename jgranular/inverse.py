@@ -289,20 +289,21 @@ def _losses(thetas, data, *, spec):
 # --------------------------------------------------------------------------- statistics
 
 
-def _standard_errors(theta, r, J, names):
-    """Delta-method standard errors of the natural parameters, numpy [p]."""
+def _standard_errors(r, J, dphi):
+    """Delta-method standard errors [p] (numpy) of φ, from the residuals r [n] and Jacobian
+    J [n, p] (both divided by sqrt(n)) in θ, and dφ/dθ [p] at the estimate."""
     r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
     n, p = J.shape
-    # r and J were divided by sqrt(n); the scale cancels in σ̂²(JᵀJ)⁻¹ except for n itself
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J)) and np.all(np.isfinite(dphi))):
+        return np.full(p, np.nan)
+    # the 1/sqrt(n) scale cancels in σ̂²(JᵀJ)⁻¹ except for n itself
     s2 = n * np.sum(r**2) / (n - p)
     try:
         cov = s2 * np.linalg.inv(n * (J.T @ J))
     except np.linalg.LinAlgError:
         return np.full(p, np.nan)
-    se_theta = np.sqrt(np.where(np.diag(cov) >= 0, np.diag(cov), np.nan))
-    log = np.array([nm in _LOG_PARAMS for nm in names])
-    dphi = np.where(log, np.exp(np.where(log, theta, 0.0)), 1.0)
-    return dphi * se_theta
+    var = np.diag(cov)
+    return np.abs(dphi) * np.sqrt(np.where(var >= 0, var, np.nan))
 
 
 # --------------------------------------------------------------------------- validation
@@ -551,27 +552,33 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
     return _result(spec, data, theta, int(k), bool(converged), hist, r, J)
 
 
+# jit-traced, so the constructors skip their eager checks: a diverged fit (α = inf) comes
+# back with converged=False instead of raising in SwitchingForce
+_model_unchecked = jax.jit(lambda theta, data, names: _model(_natural(theta, names), data),
+                           static_argnums=2)
+
+
 def _result(spec, data, theta, k, converged, hist, r, J):
     names, dtype = spec.names, data.scene.dtype
-    theta = np.asarray(theta, np.float64)
-    se = dict(zip(names, _standard_errors(theta, r, J, names), strict=True))
+    natural = _natural(theta, names)
+    dphi = np.array([float(natural[n]) if n in _LOG_PARAMS else 1.0 for n in names])
+    se = dict(zip(names, _standard_errors(r, J, dphi), strict=True))
     # a flat direction (e.g. t* while the release 2t* lies after the last observation) stops
     # every solver: a stationary point, but not an estimate
-    converged = converged and bool(np.linalg.cond(np.asarray(J)) <= 1 / np.sqrt(
-        np.finfo(dtype).eps))
-    force, scene = _model(_natural(jnp.asarray(theta, dtype), names), data)
-    hist = np.asarray(hist[: k + 1])
-    values = {n: np.exp(hist[:, i]) if n in _LOG_PARAMS else hist[:, i]
-              for i, n in enumerate(names)}
+    J = np.asarray(J)
+    converged = converged and bool(np.all(np.isfinite(J))) and bool(
+        np.linalg.cond(J) <= 1 / np.sqrt(np.finfo(dtype).eps))
+    force, scene = _model_unchecked(theta, data, names)
+    hist = hist[: k + 1]
+    history = {n: np.asarray(v) for n, v in _natural(hist[:, :-1].T, names).items()}
     stderr = jax.tree_util.tree_unflatten(
         jax.tree_util.tree_structure(force),
         [jnp.asarray(se.get(leaf, 0.0), dtype) for leaf in ("alpha", "t_star", "x_switch")])
     scene_names = [n for n in names if n not in _FORCE_PARAMS]
-    natural = _natural(jnp.asarray(theta, dtype), names)
     return FitResult(
         force=force, stderr=stderr, loss=jnp.sum(jnp.square(r)), n_iter=k,
-        converged=converged, history={"loss": 2 * hist[:, -1], **values}, scene=scene,
-        scene_params={n: natural[n] for n in scene_names},
+        converged=converged, history={"loss": np.asarray(2 * hist[:, -1]), **history},
+        scene=scene, scene_params={n: natural[n] for n in scene_names},
         scene_stderr={n: jnp.asarray(se[n], dtype) for n in scene_names})
 
 
