@@ -12,7 +12,8 @@ integrals of it: the velocity impulse ``dU = ∫ f ds`` and the position term
   boolean switch in time, ∂/∂t* of the result is identically 0: the switch is tested at grid
   times only, and moving t* a little changes no test.
 - ``"midpoint"``: ``f`` at ``(t0 + h/2, X + h/2·U_free)`` (free-flight predictor), ``dU = h f``,
-  ``dZ = h² f / 2``: second order for smooth forces.
+  ``dZ = h² f / 2``: second order for smooth forces. Like ``"left"``, it tests a switch in
+  time at one point per step, so for :class:`SwitchingForce` its ∂/∂t* is identically 0 too.
 """
 
 from __future__ import annotations
