@@ -70,8 +70,8 @@ def machine_info():
     if not cpu:
         try:
             with open("/proc/cpuinfo") as fh:
-                cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")),
-                           "")
+                names = (ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
+                cpu = next(names, "")
         except OSError:
             cpu = ""
     info = {
@@ -472,8 +472,9 @@ def report(res):
     print(f"{'implementation':44s} {'quadrature':9s} {'run: median [min–max] ×reps':34s} "
           f"{'per step':>9s} {'compile':>8s}")
     for q, row in res["quadratures"].items():
-        print(f"{'jgranular simulate (jit, lax.scan)':44s} {q:9s} {spread(row['jgranular_run']):34s}"
-              f" {fmt_s(row['jgranular_per_step_s']):>9s} {fmt_s(row['jgranular_compile_s']):>8s}")
+        print(f"{'jgranular simulate (jit, lax.scan)':44s} {q:9s} "
+              f"{spread(row['jgranular_run']):34s} {fmt_s(row['jgranular_per_step_s']):>9s} "
+              f"{fmt_s(row['jgranular_compile_s']):>8s}")
         print(f"{'numpy loop + scipy isotonic_regression':44s} {q:9s} "
               f"{spread(row['numpy_scipy_run']):34s} {fmt_s(row['numpy_per_step_s']):>9s} "
               f"{'-':>8s}")
@@ -482,9 +483,10 @@ def report(res):
         print(f"{'jgranular, save_at=None (every step saved)':44s} {'exact':9s} "
               f"{spread(s['run']):34s} {fmt_s(s['run']['median_s'] / steps):>9s}")
     cv = res["cvxopt"]
-    print(f"{'CVXOPT qp per step (paper), EXTRAPOLATED':44s} {'exact':9s} "
-          f"{fmt_s(cv['extrapolated_total_s']) + ' (= median of ' + str(len(cv['steps_timed'])) + ' steps × ' + str(steps) + ')':34s}"
-          f" {fmt_s(cv['per_step']['median_s']):>9s}")
+    extrap = (f"{fmt_s(cv['extrapolated_total_s'])} (= median of {len(cv['steps_timed'])} "
+              f"steps × {steps})")
+    print(f"{'CVXOPT qp per step (paper), EXTRAPOLATED':44s} {'exact':9s} {extrap:34s} "
+          f"{fmt_s(cv['per_step']['median_s']):>9s}")
     print()
     print("checks:")
     for q, row in res["quadratures"].items():
