@@ -103,7 +103,8 @@ def cell_edges(X, m, rho_max=None):
     The outer half-cells of the first and last particle mirror their inner halves.
     Returns (left edge of cell 0 [...], right edges [..., n]).
     """
-    w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
+    w = jnp.broadcast_to(m, X.shape)
+    w = w if rho_max is None else w / jnp.broadcast_to(rho_max, X.shape)
     wf = jnp.where(jnp.isfinite(w), w, 1.0)  # sticky particles: split gaps in half
     frac = wf[..., :-1] / (wf[..., :-1] + wf[..., 1:])
     inner = X[..., :-1] + frac * (X[..., 1:] - X[..., :-1])
@@ -146,7 +147,8 @@ def eulerian(traj, scene):
 def momentum(traj, scene):
     """Total momentum Σ m U and Σ m U_free per frame ([T] each); they agree (projections
     conserve momentum)."""
-    return jnp.sum(scene.m * traj.U, axis=-1), jnp.sum(scene.m * traj.U_free, axis=-1)
+    m = jnp.broadcast_to(scene.m, traj.U.shape)
+    return jnp.sum(m * traj.U, axis=-1), jnp.sum(m * traj.U_free, axis=-1)
 
 
 def relative_density_excess(X, m, rho_max=None):
