@@ -1,0 +1,8 @@
+"""Test configuration: float64 available, no silent rank promotion, headless matplotlib."""
+
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
