@@ -105,7 +105,7 @@ def cell_edges(X, m, rho_max=None):
     """
     w = jnp.broadcast_to(m, X.shape)
     w = w if rho_max is None else w / jnp.broadcast_to(rho_max, X.shape)
-    wf = jnp.where(jnp.isfinite(w), w, 1.0)  # sticky particles: split gaps in half
+    wf = jnp.where(w > 0, w, 1.0)  # sticky particles (w = m/inf = 0): split gaps in half
     frac = wf[..., :-1] / (wf[..., :-1] + wf[..., 1:])
     inner = X[..., :-1] + frac * (X[..., 1:] - X[..., :-1])
     if X.shape[-1] == 1:
@@ -155,4 +155,8 @@ def relative_density_excess(X, m, rho_max=None):
     """max over neighbour pairs of ρ_{i+1/2}/ρ*_{i+1/2} − 1 (≤ 0 iff admissible), per frame."""
     w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
     need = 0.5 * (w[..., 1:] + w[..., :-1])
-    return jnp.max(need / jnp.diff(X, axis=-1), axis=-1, initial=-jnp.inf) - 1.0
+    d = jnp.diff(X, axis=-1)
+    # d ≤ 0 is a violation (inf) unless both are 0: merged sticky particles (ρ* = ∞, need = 0)
+    ratio = jnp.where(d > 0, need / jnp.where(d > 0, d, 1.0),
+                      jnp.where((need > 0) | (d < 0), jnp.inf, 0.0))
+    return jnp.max(ratio, axis=-1, initial=-jnp.inf) - 1.0
