@@ -1,8 +1,20 @@
 """Test configuration: float64 available, no silent rank promotion, headless matplotlib."""
 
+import warnings
+
 import jax
 import matplotlib
 
 matplotlib.use("Agg")
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# Hypothesis imports libcst when it reports a failing example, and libcst's import raises a
+# DeprecationWarning (mypy_extensions) that filterwarnings=error turns into an INTERNALERROR
+# hiding the failure. Import it once here, with that warning silenced.
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", DeprecationWarning)
+    try:
+        import libcst  # noqa: F401
+    except ImportError:
+        pass
