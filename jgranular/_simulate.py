@@ -191,8 +191,13 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
                                                 quadrature, outputs)
     save, t0, h, slot = time_grid(t_final, dt, save_at)
     dtype = scene.dtype
-    plan = (jnp.asarray(save, dtype), jnp.asarray(t0, dtype), jnp.asarray(h, dtype),
-            jnp.asarray(slot, jnp.int32))
+    # Step sizes as differences of the grid rounded to the working dtype, so that t0 + h is
+    # exactly the next step's t0 (Sterbenz). Casting h separately broke that in float32, and
+    # the switching force's kinks at a grid-aligned t* were then counted twice (or not at all):
+    # ∂X/∂t* came out 0.5× or 1.5× the true value.
+    t0_d = jnp.asarray(t0, dtype)
+    h_d = jnp.asarray(np.append(t0[1:], save[-1]), dtype) - t0_d if len(t0) else t0_d
+    plan = (jnp.asarray(save, dtype), t0_d, h_d, jnp.asarray(slot, jnp.int32))
     return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs)
 
 
