@@ -6,11 +6,15 @@ reuses their compiled scans.
 
 import collections
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jgranular as jg
+
+# one compiled computation per shape instead of op-by-op dispatch (compile time)
+eulerian = jax.jit(jg.eulerian)
 
 
 def touching(X, m, rho_max):
@@ -21,7 +25,7 @@ def touching(X, m, rho_max):
 def test_two_blocks_fields():
     scene = jg.two_blocks(200)
     traj = jg.simulate(scene, jg.SwitchingForce(0.5, 1.0), 4.0, 0.05)
-    f = jg.eulerian(traj, scene)
+    f = eulerian(traj, scene)
     T, n = traj.X.shape
     for a in (f.x, f.edges, f.rho, f.rho_max, f.u, f.gamma):
         assert a.shape == (T, n)
@@ -55,7 +59,7 @@ def test_heterogeneous_fields():
     scene = jg.heterogeneous(n)
     force = jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5)
     traj = jg.simulate(scene, force, 0.7, 0.05, save_at=list(np.linspace(0.05, 0.7, 14)))
-    f = jg.eulerian(traj, scene)
+    f = eulerian(traj, scene)
     X = np.asarray(traj.X)
     ratio = np.asarray(f.rho) / np.asarray(f.rho_max)
     np.testing.assert_allclose(np.asarray(f.rho_max),
@@ -81,12 +85,12 @@ def test_single_frame_and_sticky():
     Frame = collections.namedtuple("Frame", "X U Gamma")
     scene = jg.Scene([1.0, 1.0], [0.0, 1.0], [1.0, -1.0], rho_max=np.inf)
     traj = jg.simulate(scene, jg.ZeroForce(), 1.0, 0.25)
-    f = jg.eulerian(traj, scene)
+    f = eulerian(traj, scene)
     # ρ* = ∞: gaps split in half; two unit masses 1 − 2t apart, then merged (a Dirac: ρ = ∞)
     rho = np.asarray(f.rho)
     np.testing.assert_allclose(rho[:2], [[1.0, 1.0], [2.0, 2.0]], rtol=1e-15)
     assert np.all(np.isinf(rho[2:])) and np.all(np.isfinite(np.asarray(f.left)))
-    one = jg.eulerian(Frame(traj.X[1], traj.U[1], traj.Gamma[1]), scene)
+    one = eulerian(Frame(traj.X[1], traj.U[1], traj.Gamma[1]), scene)
     assert one.rho.shape == (2,) and one.left.shape == ()
     np.testing.assert_allclose(np.asarray(one.rho), rho[1], rtol=1e-15)
 
@@ -94,7 +98,7 @@ def test_single_frame_and_sticky():
 @pytest.mark.parametrize("n", [1, 2])
 def test_tiny_scenes(n):
     scene = jg.Scene(np.full(n, 0.5), np.arange(n) * 1.0, np.zeros(n))
-    f = jg.eulerian(jg.simulate(scene, jg.ZeroForce(), 0.1, 0.1), scene)
+    f = eulerian(jg.simulate(scene, jg.ZeroForce(), 0.1, 0.1), scene)
     # one particle: a cell of its compressed width; two 1 apart: each cell 1 wide
     expected = 1.0 if n == 1 else 0.5
     np.testing.assert_allclose(np.asarray(f.rho), expected, rtol=1e-15)

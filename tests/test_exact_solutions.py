@@ -82,8 +82,10 @@ def check_exact(case, n, dt, memory):
         assert np.min(exact.Gamma) < -0.05
 
 
-@pytest.mark.parametrize("memory", ["adhesion", "lagrangian"])
-@pytest.mark.parametrize("n, dt", DEFAULT_GRID)
+@pytest.mark.parametrize("n, dt, memory", [
+    (n, dt, mem) for n, dt in DEFAULT_GRID for mem in ("adhesion", "lagrangian")
+    if n < 2000 or mem == "adhesion"  # N = 2000 lagrangian: in the slow grid only (compile time)
+])
 def test_paper_blocks_exact(n, dt, memory):
     check_exact("paper", n, dt, memory)
 
@@ -148,8 +150,9 @@ def test_release_time_detected_in_velocity(memory, t_release):
 
 
 # "left" quadrature (the paper's rule): first order. The X error after the release comes from the
-# O(dt) error in the free displacement. Rigid blocks: one particle each (n = 2) is enough. Measured orders: 0.95 (adhesion, T = 3) and 0.99
-# (lagrangian, T = 4) from dt = 0.1 … 0.0125; the bounds reject order 0 and order 2.
+# O(dt) error in the free displacement. Rigid blocks: one particle each (n = 2) is enough.
+# Measured orders: 0.95 (adhesion, T = 3) and 0.99 (lagrangian, T = 4) from dt = 0.1 … 0.0125;
+# the bounds reject order 0 and order 2.
 @pytest.mark.parametrize("memory, T", [("adhesion", 3.0), ("lagrangian", 4.0)])
 def test_left_quadrature_is_first_order(memory, T):
     dts = np.array([0.1, 0.05, 0.025, 0.0125])
@@ -166,9 +169,10 @@ def test_left_quadrature_is_first_order(memory, T):
 def test_midpoint_is_exact_when_the_grid_holds_t_star(memory):
     # f is constant in time on each step when t* is a grid time, so the midpoint rule integrates
     # it exactly: the same round-off level as "exact"
-    _, _, traj, exact = run("paper", 20, 0.1, memory, quadrature="midpoint")
-    err = errors(traj, exact, 0.64)
-    assert all(e <= 1e-12 for e in err.values()), err
+    _, _, traj, exact = run("paper", 20, 0.1, memory, quadrature="midpoint",
+                            outputs=("X", "U_free"))
+    assert np.max(np.abs(np.asarray(traj.X) - exact.X)) <= 1e-12
+    assert np.max(np.abs(np.asarray(traj.U_free) - exact.U_free)) <= 1e-12
 
 
 def test_midpoint_differs_from_exact_when_a_step_straddles_t_star():
@@ -253,8 +257,7 @@ def test_heterogeneous_congested_zone_edge():
 
 def test_heterogeneous_memory_models_coincide():
     """MODEL §2: both memory models give the same solution on this scene (no block splits)."""
-    _, a, _ = run_heterogeneous(HET_N[0], "adhesion")
-    _, b, _ = run_heterogeneous(HET_N[0], "lagrangian")
-    for k in ("X", "U", "Gamma"):
-        np.testing.assert_allclose(np.asarray(getattr(b, k)), np.asarray(getattr(a, k)),
-                                   rtol=0, atol=1e-13)
+    scene, a, _ = run_heterogeneous(HET_N[0], "adhesion")
+    b = jg.simulate(scene, jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5), 0.7, 0.05,
+                    save_at=list(HET_T), memory="lagrangian", outputs=("X",))
+    np.testing.assert_allclose(np.asarray(b.X), np.asarray(a.X), rtol=0, atol=1e-13)

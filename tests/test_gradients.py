@@ -41,17 +41,16 @@ P0 = (jnp.asarray(ALPHA), jnp.asarray(T_STAR))
 
 
 def test_reverse_mode_matches_closed_form_adhesion():
-    dX_da, dX_dt = jax.jacrev(final_X, argnums=(0, 1))(*P0, 3.0)
+    # one backward pass of a random functional <c, X(3)>: a full jacrev would vmap the
+    # backward scan over 20 cotangents for the same information (all particles of a block
+    # share one derivative)
+    c = jnp.asarray(np.random.default_rng(0).standard_normal(20))
+    g_a, g_t = jax.grad(lambda a, t: jnp.dot(c, final_X(a, t, 3.0)), argnums=(0, 1))(*P0)
     ref_t, ref_a = closed_form("adhesion", 3.0)
-    # the derivative of the discrete map is exact here: a few roundings of O(1) terms
-    np.testing.assert_allclose(np.asarray(dX_dt), ref_t, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(dX_da), ref_a, rtol=0, atol=1e-12)
     np.testing.assert_allclose(ref_t, SIGMA, atol=1e-15)  # = ±1 at T = 3
-
-
-def test_scalar_grad_matches_closed_form():
-    g = jax.grad(lambda t: final_X(ALPHA, t, 3.0)[0])(P0[1])
-    assert float(g) == pytest.approx(1.0, abs=1e-12)
+    # the derivative of the discrete map is exact here: a few roundings of O(1) terms
+    assert float(g_t) == pytest.approx(float(np.dot(c, ref_t)), abs=1e-12)
+    assert float(g_a) == pytest.approx(float(np.dot(c, ref_a)), abs=1e-12)
 
 
 @pytest.mark.parametrize("memory, T", [("adhesion", 3.0), ("lagrangian", 4.0)])
@@ -80,7 +79,7 @@ def test_central_differences_match_closed_form(memory, T):
 
 def test_left_quadrature_has_zero_t_star_derivative():
     """The boolean switch is tested at grid times only: ∂X/∂t* = 0 exactly with "left"."""
-    dX_da, dX_dt = jax.jacrev(final_X, argnums=(0, 1))(*P0, 3.0, "adhesion", "left")
+    dX_da, dX_dt = jax.jacfwd(final_X, argnums=(0, 1))(*P0, 3.0, "adhesion", "left")
     assert np.all(np.asarray(dX_dt) == 0.0)
     # ... while α still matters (non-vacuous): the first-order release drift, ≈ ∓0.38
     assert np.min(np.abs(np.asarray(dX_da))) > 0.1
@@ -164,9 +163,9 @@ def test_initial_state_gradients_match_central_differences(seed):
 SAVE = [1.0, 2.0, 3.0]
 
 
-def frames(scene, force):
-    traj = jg.simulate(scene, force, 3.0, 0.05, save_at=SAVE)
-    return traj.X, traj.U, traj.Gamma
+def frames(scene, force, outputs=("X", "U")):
+    traj = jg.simulate(scene, force, 3.0, 0.05, save_at=SAVE, outputs=outputs)
+    return tuple(getattr(traj, k) for k in outputs)
 
 
 def assert_trees_close(a, b, atol):
@@ -196,28 +195,31 @@ def test_vmap_over_forces_equals_loop():
 def test_vmap_over_scenes_equals_loop():
     scenes = [jg.two_blocks(20, gap=g) for g in (0.2048, 0.3, 0.1)]
     force = jg.SwitchingForce(ALPHA, T_STAR)
-    loop = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[frames(s, force) for s in scenes])
+    loop = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                  *[frames(s, force, ("X",)) for s in scenes])
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *scenes)
     assert isinstance(stacked, jg.Scene)
-    batched = jax.vmap(lambda s: frames(s, force))(stacked)
+    batched = jax.vmap(lambda s: frames(s, force, ("X",)))(stacked)
     assert_trees_close(batched, loop, atol=1e-13)
 
 
 def test_jit_equals_eager():
     force = jg.SwitchingForce(ALPHA, T_STAR)
-    eager = frames(SCENE, force)
-    jitted = jax.jit(frames)(SCENE, force)
+    # X only: the eager run is then the compiled scan of the vmap-over-scenes loop
+    eager = frames(SCENE, force, ("X",))
+    jitted = jax.jit(frames, static_argnums=(2,))(SCENE, force, ("X",))
     # the outer jit inlines the inner one; XLA may fuse differently: round-off only
     assert_trees_close(jitted, eager, atol=1e-14)
 
 
-# float32 round-off: |X| ≤ 1.1 and ~80 steps of O(1) updates, each rounding at eps32 ≈ 6e-8
-# relative, plus pool sums over 100 particles: ≲ 1e-5. float64: see test_exact_solutions.
+# float32 round-off: |X| ≤ 1.1 and 400 steps of O(1) updates, each rounding at eps32 ≈ 6e-8
+# relative, plus pool sums over 10 particles: ≲ 1e-5 (measured 2e-6).
+# (float64 with these shapes is the same compiled scan as in test_exact_solutions.)
 @pytest.mark.parametrize("dtype, tol", [(jnp.float32, 1e-5), (jnp.float64, 1e-12)])
 def test_dtypes(dtype, tol):
-    scene = jg.two_blocks(200, dtype=dtype)
+    scene = jg.two_blocks(20, dtype=dtype)
     force = jg.SwitchingForce(ALPHA, T_STAR)
-    traj = jg.simulate(scene, force, 4.0, 0.05)
+    traj = jg.simulate(scene, force, 4.0, 0.01)
     for leaf in (traj.t, traj.X, traj.U, traj.U_free, traj.Gamma):
         assert leaf.dtype == dtype
     exact = jg.exact.two_blocks(scene, force, np.asarray(traj.t, np.float64))

@@ -131,9 +131,14 @@ def test_some_scene_collides_and_lagrangian_gamma_can_be_positive():
 @pytest.mark.parametrize("memory", ["adhesion", "lagrangian"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_sticky_particles_are_a_projected_free_flight(memory, seed):
-    """ρ* = ∞, f = 0: X_t = P(X0 + t·U0), P the m-weighted isotonic regression (MODEL §2)."""
+    """ρ* = ∞, f = 0: X_t = P(X0 + t·U0), P the m-weighted isotonic regression (MODEL §2).
+
+    f = 0 as the wave trap with zero parameters (exactly 0.0), which reuses the compiled scan
+    of the random-scene tests; ZeroForce itself runs in test_eulerian.
+    """
     scene = random_scene(seed, 0.0, sticky=True)
-    traj = jg.simulate(scene, jg.ZeroForce(), T_FINAL, DT, memory=memory)
+    zero = jg.FunctionForce(wave_trap, {k: jnp.asarray(0.0) for k in ("k", "c", "a", "om")})
+    traj = jg.simulate(scene, zero, T_FINAL, DT, memory=memory)
     t = np.asarray(traj.t)
     m, X0, U0 = (np.asarray(a) for a in (scene.m, scene.X0, scene.U0))
     ref = np.stack([scipy_isotonic(X0 + tk * U0, weights=m).x for tk in t])
