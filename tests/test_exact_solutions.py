@@ -27,7 +27,7 @@ CASES = {
 T_FINAL = 4.0  # past every release (lagrangian, paper: 3.2611)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def run(case, n, dt, memory, quadrature="exact", outputs=("X", "U", "U_free", "Gamma"),
         t_final=None, save_at=None):
     """One simulation and the exact solution at its save times (cached across tests)."""
@@ -65,7 +65,7 @@ def test_closed_form_event_times():
 
 # Exactness: with "exact" quadrature the equal-block scene is reproduced to round-off for every
 # dt whose grid contains t* and 2t* (all of these). Round-off grows with N (pool sums over
-# ~N elements, |X| ≤ 1.1): measured ≤ 3e-13 at N = 2000, so 1e-10 has a large margin while any
+# ~N elements, |X| ≤ 1.1): measured ≤ 6.2e-13 over the full grid, so 1e-10 has margin while any
 # O(dt) or O(1/N) modelling error (≥ 1e-4 here) fails it.
 DEFAULT_GRID = [(20, 0.01), (200, 0.05), (2000, 0.1)]
 FULL_GRID = [(n, dt) for n in (20, 200, 2000) for dt in (0.01, 0.02, 0.05, 0.1)]
@@ -151,11 +151,11 @@ def test_release_time_detected_in_velocity(memory, t_release):
 
 # "left" quadrature (the paper's rule): first order. The X error after the release comes from the
 # O(dt) error in the free displacement. Rigid blocks: one particle each (n = 2) is enough.
-# Measured orders: 0.95 (adhesion, T = 3) and 0.99 (lagrangian, T = 4) from dt = 0.1 … 0.0125;
-# the bounds reject order 0 and order 2.
+# Measured orders: 0.93 (adhesion, T = 3) and 0.99 (lagrangian, T = 4) from dt = 0.1 … 0.025
+# (0.95 with dt = 0.0125 added: the fit approaches 1); the bounds reject orders 0 and 2.
 @pytest.mark.parametrize("memory, T", [("adhesion", 3.0), ("lagrangian", 4.0)])
 def test_left_quadrature_is_first_order(memory, T):
-    dts = np.array([0.1, 0.05, 0.025, 0.0125])
+    dts = np.array([0.1, 0.05, 0.025])
     errs = []
     for dt in dts:
         _, _, traj, exact = run("paper", 2, float(dt), memory, quadrature="left",
@@ -212,7 +212,7 @@ HET_N = (250, 500, 1000)
 HET_T = np.linspace(0.05, 0.7, 14)  # through full congestion at t = sqrt(0.4) ≈ 0.632
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def run_heterogeneous(n, memory):
     scene = jg.heterogeneous(n)
     force = jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5)

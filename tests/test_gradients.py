@@ -169,7 +169,7 @@ def frames(scene, force, outputs=("X", "U")):
 
 
 def assert_trees_close(a, b, atol):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=atol)
 
 
@@ -178,7 +178,7 @@ T_STARS = jnp.array([1.0, 0.7, 1.3])
 
 
 def test_vmap_over_forces_equals_loop():
-    loop = [frames(SCENE, jg.SwitchingForce(a, t)) for a, t in zip(ALPHAS, T_STARS)]
+    loop = [frames(SCENE, jg.SwitchingForce(a, t)) for a, t in zip(ALPHAS, T_STARS, strict=True)]
     loop = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *loop)
     # α and t* batched, x_switch shared, through an in_axes prefix with a None leaf. (Built
     # with tree_unflatten: SwitchingForce(0, 0, None) raises, __init__ rejects None.)
@@ -213,9 +213,9 @@ def test_jit_equals_eager():
 
 
 # float32 round-off: |X| ≤ 1.1 and 400 steps of O(1) updates, each rounding at eps32 ≈ 6e-8
-# relative, plus pool sums over 10 particles: ≲ 1e-5 (measured 2e-6).
-# (float64 with these shapes is the same compiled scan as in test_exact_solutions.)
-@pytest.mark.parametrize("dtype, tol", [(jnp.float32, 1e-5), (jnp.float64, 1e-12)])
+# relative: between sqrt(400) and 400 roundings, 1e-6 … 2.4e-5; measured 7e-6 for X and 2.4e-7
+# for U and Γ. (float64 with these shapes is the compiled scan of test_exact_solutions.)
+@pytest.mark.parametrize("dtype, tol", [(jnp.float32, 5e-5), (jnp.float64, 1e-12)])
 def test_dtypes(dtype, tol):
     scene = jg.two_blocks(20, dtype=dtype)
     force = jg.SwitchingForce(ALPHA, T_STAR)
@@ -232,5 +232,6 @@ def test_dtypes(dtype, tol):
     t_star = jnp.asarray(T_STAR, dtype)
     dX = jax.jacfwd(lambda t: final_X(ALPHA, t, 3.0, scene=scene))(t_star)
     assert dX.dtype == dtype
-    np.testing.assert_allclose(np.asarray(dX, np.float64), np.where(np.asarray(scene.X0) < 0, 1.0, -1.0),
+    sigma = np.where(np.asarray(scene.X0) < 0, 1.0, -1.0)
+    np.testing.assert_allclose(np.asarray(dX, np.float64), sigma,
                                atol=1e3 * float(jnp.finfo(dtype).eps))

@@ -120,7 +120,7 @@ def test_reversed_input_is_one_pool_at_the_weighted_mean():
 
 
 def test_single_element():
-    S = jg.isotonic_regression(jnp.array([2.5]), jnp.array([0.3]))
+    S = iso_jit(jnp.array([2.5]), jnp.array([0.3]))
     assert S.shape == (1,)
     np.testing.assert_allclose(np.asarray(S), [2.5], rtol=4 * EPS64)
 
@@ -171,7 +171,7 @@ def test_vmap_equals_loop():
     rng = np.random.default_rng(6)
     Y, W = rng.standard_normal((5, 31)), rng.uniform(0.1, 3, (5, 31))
     batched = np.asarray(jax.vmap(jg.isotonic_regression)(jnp.asarray(Y), jnp.asarray(W)))
-    ref = np.stack([scipy_iso(y, w) for y, w in zip(Y, W)])
+    ref = np.stack([scipy_iso(y, w) for y, w in zip(Y, W, strict=True)])
     np.testing.assert_allclose(batched, ref, atol=1e-14)
 
 
@@ -211,7 +211,8 @@ def test_derivatives_match_central_differences(seed):
     f = lambda y, w: np.asarray(iso_jit(jnp.asarray(y), jnp.asarray(w)))  # noqa: E731
     eps_y = np.sqrt(EPS64) * np.abs(y).max()
     eps_w = np.sqrt(EPS64) * np.abs(w).max()
-    for yy, ww in ((y + eps_y * dy, w), (y - eps_y * dy, w), (y, w + eps_w * dw), (y, w - eps_w * dw)):
+    for yy, ww in ((y + eps_y * dy, w), (y - eps_y * dy, w),
+                   (y, w + eps_w * dw), (y, w - eps_w * dw)):
         np.testing.assert_array_equal(scipy_pools(yy, ww)[0], ids0)  # FD validity: same pools
     fd_y = (f(y + eps_y * dy, w) - f(y - eps_y * dy, w)) / (2 * eps_y)
     fd_w = (f(y, w + eps_w * dw) - f(y, w - eps_w * dw)) / (2 * eps_w)

@@ -57,8 +57,8 @@ def test_from_density_midpoint_quantiles():
     s = jg.from_density(bump, (a, b), n, rho_max=10.0)  # ρ0 ≤ 2.1 < ρ*
     total = quad(bump, a, b, epsabs=1e-13, epsrel=1e-13)[0]
     F = lambda x: quad(bump, a, x, epsabs=1e-13, epsrel=1e-13)[0]  # noqa: E731
-    ref = np.array([brentq(lambda x: F(x) - (k + 0.5) * total / n, a, b, xtol=1e-15)
-                    for k in range(n)])
+    targets = (np.arange(n) + 0.5) * total / n
+    ref = np.array([brentq(lambda x, c=c: F(x) - c, a, b, xtol=1e-15) for c in targets])
     # both solve F(x) = target to ~1e-15; the density is O(1)
     np.testing.assert_allclose(np.asarray(s.X0), ref, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(s.m), total / n, rtol=1e-13)
