@@ -138,7 +138,7 @@ def eulerian(traj, scene):
     >>> f.rho.shape
     (11, 20)
     """
-    X = traj.X
+    X = jnp.asarray(traj.X)  # canonical dtype (a float64 numpy exact solution without x64)
     m = jnp.broadcast_to(scene.m, X.shape)
     left, edges = cell_edges(X, m, scene.rho_max)
     lefts = jnp.concatenate([left[..., None], edges[..., :-1]], axis=-1)
@@ -146,7 +146,8 @@ def eulerian(traj, scene):
     rho_max = jnp.broadcast_to(
         jnp.ones((), X.dtype) if scene.rho_max is None else scene.rho_max, X.shape
     )
-    return EulerianFields(X, left, edges, rho, rho_max, traj.U, traj.Gamma)
+    U, G = jnp.asarray(traj.U), jnp.asarray(traj.Gamma)
+    return EulerianFields(X, left, edges, rho, rho_max, U, G)
 
 
 def momentum(traj, scene):
