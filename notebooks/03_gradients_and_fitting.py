@@ -22,17 +22,15 @@
 # 1. **Sensitivities.** ∂X/∂t* and ∂X/∂α at t = 3, against their closed forms — and why the
 #    paper's left-rectangle quadrature says ∂X/∂t* = 0.
 # 2. **The loss landscape** in (α, t*), a 2-D grid evaluated in one `jax.vmap`.
-# 3. **A fit with error bars**: least squares with the Jacobian from `jax.jacfwd`, and a check
-#    that the error bars are honest.
+# 3. **A fit with error bars**: least squares with `jg.fit`, an error ellipse from the Jacobian
+#    of `jax.jacfwd`, and a check that the error bars are honest.
 
 # %%
 import os
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jaxopt
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Ellipse
@@ -40,7 +38,7 @@ from matplotlib.patches import Ellipse
 import jgranular as jg
 
 # Float64: the sensitivities are compared with closed forms to 1e-10, and the fit's
-# Gauss-Newton covariance (JᵀJ)⁻¹ is better conditioned in double precision. The library
+# Gauss-Newton covariance σ̂²(JᵀJ)⁻¹ is better conditioned in double precision. The library
 # follows the input dtype and never sets this flag; a notebook may.
 jax.config.update("jax_enable_x64", True)
 
@@ -245,50 +243,48 @@ plt.show()
 # %% [markdown]
 # ## 4 · A fit with error bars
 #
-# Least squares on the residuals. The solver is `jaxopt.ScipyLeastSquares` (scipy's
-# trust-region reflective method, fed the residuals and their Jacobian by JAX). At the optimum
-# the Gauss-Newton approximation gives the covariance of the estimate, cov = (JᵀJ)⁻¹ with J =
-# ∂residual/∂θ from `jax.jacfwd` (the residuals are already divided by the noise level), and
-# the error bars are the square roots of its diagonal.
+# `jg.fit` does the least squares (Gauss-Newton on the residuals, `method="gauss-newton"`,
+# the default, with their Jacobian from JAX) and returns the fitted force and its standard
+# errors, both as `SwitchingForce` pytrees. The errors come from the Gauss-Newton covariance
+# σ̂²(JᵀJ)⁻¹ at the optimum, with the noise variance σ̂² = RSS/(n − 2) estimated from the
+# residuals: the fit is not told that σ = 0.01, so σ̂ is a check too.
 #
-# `fit_least_squares` below is a stand-in for `jg.fit` (issue 3, in progress); it returns the
-# same kind of result — parameters, standard errors, covariance — so the swap is local.
+# The error ellipses also need the correlation of α and t*, which `jg.fit` does not return: we
+# take it from (JᵀJ)⁻¹, J the `jax.jacfwd` Jacobian of this notebook's `residuals` at the
+# estimate, and scale it by `jg.fit`'s standard errors, which gives exactly the σ̂²(JᵀJ)⁻¹
+# behind them (the assert checks it).
 
 # %%
-class FitSketch(NamedTuple):
-    """What this notebook needs from a fit; jg.FitResult is expected to carry the same."""
-
-    params: jax.Array  # [2] (α, t*)
-    stderr: jax.Array  # [2]
-    cov: jax.Array  # [2, 2]
-    chi2: float  # Σ residual² at the optimum
-    n_eval: int
-
-
-_solver = jaxopt.ScipyLeastSquares(fun=residuals, method="trf")
-_jacobian = jax.jit(jax.jacfwd(residuals))
-
-
-def fit_least_squares(data, theta0):
-    sol = _solver.run(theta0, data)
-    J = _jacobian(sol.params, data)
-    cov = jnp.linalg.inv(J.T @ J)
-    chi2 = float(jnp.sum(residuals(sol.params, data) ** 2))
-    return FitSketch(sol.params, jnp.sqrt(jnp.diag(cov)), cov, chi2, int(sol.state.num_fun_eval))
-
-
 theta0 = jnp.array([0.4, 1.15])  # the cross on the landscape
+
+
+def fit(data):
+    """jg.fit of (α, t*) to the tracer data, from the starting guess θ0."""
+    return jg.fit(scene_fit, jg.SwitchingForce(*theta0), T_OBS, data, particles=tracers,
+                  dt=DT_FIT)
+
+
 start = time.perf_counter()
-# TODO(jg.fit): when jg.fit lands (issue 3), replace the next line with a call to jg.fit
-#   (e.g. `result = jg.fit(scene_fit, data, jg.SwitchingForce(*theta0), ...)`) and read
-#   result.params / result.stderr / result.cov from its FitResult; nothing below changes.
-result = fit_least_squares(data, theta0)
-print(f"fit in {time.perf_counter() - start:.1f} s (with compile), {result.n_eval} evaluations")
-for name, value, err, true in zip(("α", "t*"), result.params, result.stderr, TRUE):
-    print(f"  {name:2s} = {float(value):.4f} ± {float(err):.4f}   (true {float(true)}, "
-          f"{abs(float(value) - float(true)) / float(err):.1f} σ away)")
-dof = data.size - 2
-print(f"  χ² = {result.chi2:.1f} for {dof} degrees of freedom")
+result = fit(data)
+print(f"jg.fit in {time.perf_counter() - start:.1f} s (with compile): {result.n_iter} "
+      f"iterations, converged = {result.converged}")
+theta_hat = jnp.array([result.force.alpha, result.force.t_star])
+stderr = np.array([result.stderr.alpha, result.stderr.t_star])
+for name, value, err, true in zip(("α", "t*"), np.asarray(theta_hat), stderr, TRUE):
+    print(f"  {name:2s} = {value:.4f} ± {err:.4f}   (true {float(true)}, "
+          f"{abs(value - float(true)) / err:.1f} σ away)")
+n_obs, dof = data.size, data.size - 2
+sigma_hat = np.sqrt(n_obs * float(result.loss) / dof)  # result.loss = RSS / n_obs
+print(f"  χ² = {n_obs * float(result.loss) / NOISE**2:.1f} for {dof} degrees of freedom, "
+      f"σ̂ = {sigma_hat:.4f} (true {NOISE})")
+
+J = np.asarray(jax.jacfwd(residuals)(theta_hat, data))  # [n_obs, 2], in units of NOISE
+cov_unit = np.linalg.inv(J.T @ J)  # the covariance if σ were known to be NOISE
+sd_unit = np.sqrt(np.diag(cov_unit))
+corr = cov_unit / np.outer(sd_unit, sd_unit)
+cov = corr * np.outer(stderr, stderr)
+np.testing.assert_allclose(sd_unit * sigma_hat / NOISE, stderr, rtol=1e-6)
+print(f"  correlation of α and t*: {corr[0, 1]:+.3f}")
 
 # %% [markdown]
 # A single fit can land a couple of σ from the truth (look at the numbers above: this noise
@@ -311,11 +307,12 @@ def ellipse(ax, center, cov, nsig, **kw):
 
 
 start = time.perf_counter()
-repeats = [fit_least_squares(clean + NOISE * jax.random.normal(jax.random.PRNGKey(k), clean.shape),
-                             theta0) for k in range(1, N_REPEAT + 1)]
-print(f"{N_REPEAT} more fits in {time.perf_counter() - start:.1f} s")
-est = np.array([np.asarray(r.params) for r in repeats])
-icov = np.linalg.inv(np.asarray(result.cov))
+repeats = [fit(clean + NOISE * jax.random.normal(jax.random.PRNGKey(k), clean.shape))
+           for k in range(1, N_REPEAT + 1)]
+print(f"{N_REPEAT} more fits in {time.perf_counter() - start:.1f} s, all converged: "
+      f"{all(r.converged for r in repeats)}")
+est = np.array([[float(r.force.alpha), float(r.force.t_star)] for r in repeats])
+icov = np.linalg.inv(cov)
 mahal = np.einsum("ki,ij,kj->k", est - np.asarray(TRUE), icov, est - np.asarray(TRUE))
 print(f"inside the 68 % region: {np.mean(mahal < 2.30):.0%}, "
       f"inside the 95 % region: {np.mean(mahal < 6.18):.0%}")
@@ -323,25 +320,25 @@ print(f"inside the 68 % region: {np.mean(mahal < 2.30):.0%}, "
 fig, axes = plt.subplots(1, 2, figsize=(13, 4.6), constrained_layout=True)
 ax = axes[0]
 for nsig, ls in ((1.52, "-"), (2.49, "--")):  # √χ²₂ at 68 % and 95 %
-    ellipse(ax, TRUE, result.cov, nsig, color="k", ls=ls, lw=1.2)
+    ellipse(ax, TRUE, cov, nsig, color="k", ls=ls, lw=1.2)
 ax.plot(est[:, 0], est[:, 1], "o", color="C1", ms=5, label=f"{N_REPEAT} fits to fresh noise")
-ax.errorbar(*np.asarray(result.params), xerr=float(result.stderr[0]),
-            yerr=float(result.stderr[1]), fmt="s", color="C0", capsize=3, label="the fit above")
+ax.errorbar(*np.asarray(theta_hat), xerr=stderr[0], yerr=stderr[1], fmt="s", color="C0",
+            capsize=3, label="the fit above")
 ax.plot(*TRUE, "k*", ms=12, label="truth")
-pad = 8 * np.asarray(result.stderr)  # half-widths of the view
+pad = 8 * stderr  # half-widths of the view
 ax.set(xlim=(ALPHA - pad[0], ALPHA + pad[0]), ylim=(T_STAR - pad[1], T_STAR + pad[1]),
        xlabel="α", ylabel="t*", title="estimates and the 68 % / 95 % regions around the truth")
 ax.legend(fontsize=8, loc="upper left")
 ax.grid(alpha=0.3)
 
 ax = axes[1]
-best = jg.simulate(scene_fit, jg.SwitchingForce(*result.params), 4.0, DT_FIT, outputs="X")
+best = jg.simulate(scene_fit, result.force, 4.0, DT_FIT, outputs="X")
 for j, i in enumerate(tracers):
     ax.errorbar(T_OBS, np.asarray(data)[:, j], yerr=NOISE, fmt="o", ms=3, color=f"C{j}")
     ax.plot(best.t, np.asarray(best.X)[:, i], color=f"C{j}", lw=1)
 ax.set(xlabel="t", ylabel="tracer position",
-       title=f"fitted model: α = {float(result.params[0]):.3f} ± {float(result.stderr[0]):.3f}, "
-             f"t* = {float(result.params[1]):.3f} ± {float(result.stderr[1]):.3f}")
+       title=f"fitted model: α = {float(result.force.alpha):.3f} ± {stderr[0]:.3f}, "
+             f"t* = {float(result.force.t_star):.3f} ± {stderr[1]:.3f}")
 ax.grid(alpha=0.3)
 plt.show()
 

@@ -24,7 +24,8 @@
 #    release time;
 # 2. propagate uncertainty in the gap *and* both velocities, and look at the spread of the
 #    contact and release times in both memory models;
-# 3. find that a drifting block does not break where the two blocks met.
+# 3. find that a drifting block does not break where the two blocks met;
+# 4. run the same ensemble split over several devices with `jg.ensemble`.
 
 # %%
 import os
@@ -268,29 +269,48 @@ ax.grid(alpha=0.3)
 plt.show()
 
 # %% [markdown]
-# ## 4 · Sharding the ensemble over devices (placeholder)
+# ## 4 · Sharding the ensemble over devices
 #
-# A helper that splits an ensemble over several devices (`shard_map`; issue 4) is being
-# written. This cell runs only if the installed `jgranular` has one, and then checks it
-# against the `vmap` run above; otherwise it says so and does nothing.
-# TODO(issue 4): adjust the call below to the helper's actual name and signature once merged.
+# `jg.ensemble(fn, *batched, mesh=...)` is `jax.vmap(fn)` over the leading axis of every leaf
+# of its batched arguments; with `mesh="auto"` it splits that axis over all local devices
+# (`jax.shard_map`: each device runs the vmapped members of its slice, no communication).
+# On GPUs the devices are just there; on a CPU, JAX shows several only if
+# `XLA_FLAGS=--xla_force_host_platform_device_count=2` (or more) is in the environment before
+# `jax` is first imported, e.g. set in the shell that starts Jupyter. With one device
+# `mesh="auto"` is a plain `vmap`, so this section runs, and must agree, either way.
+#
+# The members are now whole `Scene`s: `jax.vmap(make_scene)` builds one `Scene` whose leaves
+# have a leading axis B, and each member reduces to its largest gap over time, as in part 2.
+# `jg.ensemble` traces and compiles on every call, so we wrap it in `jax.jit` to time the
+# compiled run separately. Forced CPU devices share the same cores: expect no speed-up here,
+# only the same numbers.
 
 # %%
-helper_name = next((name for name in ("simulate_sharded", "simulate_ensemble", "ensemble")
-                    if hasattr(jg, name)), None)
-if helper_name is None:
-    print("no sharded-ensemble helper in this jgranular (expected as jg.simulate_sharded, "
-          f"issue 4); {len(jax.devices())} device(s) visible: {jax.devices()}")
-else:
-    scenes = jax.vmap(make_scene)(gap, u_left, u_right)  # a Scene with [B, N] leaves
-    start = time.perf_counter()
-    sharded = getattr(jg, helper_name)(scenes, force, T_FINAL, DT, outputs="X")
-    jax.block_until_ready(sharded.X)
-    spacing = np.max(np.diff(np.asarray(sharded.X), axis=-1) - width, axis=-1)
-    same = np.allclose(spacing, raw["adhesion"][0], atol=1e-12)
-    print(f"jg.{helper_name}: {B} members in {time.perf_counter() - start:.1f} s on "
-          f"{len(jax.devices())} device(s); agrees with vmap: {same}")
-    assert same
+scenes = jax.vmap(make_scene)(gap, u_left, u_right)  # a Scene with [B, N] leaves
+
+
+def largest_gap(scene):
+    traj = jg.simulate(scene, force, T_FINAL, DT, outputs="X")  # memory="adhesion"
+    return jnp.max(jnp.diff(traj.X, axis=1) - width, axis=1)  # [T]
+
+
+print(f"{jax.device_count()} device(s): {jax.devices()}")
+runs = {'mesh="auto"': jax.jit(lambda s: jg.ensemble(largest_gap, s, mesh="auto")),
+        "mesh=None (vmap)": jax.jit(lambda s: jg.ensemble(largest_gap, s))}
+results = {}
+for label, run in runs.items():
+    seconds = []
+    for _ in range(2):  # with compile, then compiled
+        start = time.perf_counter()
+        results[label] = jax.block_until_ready(run(scenes))
+        seconds.append(time.perf_counter() - start)
+    print(f"jg.ensemble, {label:16s}: {B} members in {seconds[0]:.2f} s with compile, "
+          f"{seconds[1]:.3f} s compiled")
+out = results['mesh="auto"']
+print(f"output {out.shape} on {out.sharding}")
+deviation = max(np.max(np.abs(np.asarray(v) - raw["adhesion"][0])) for v in results.values())
+print(f"largest deviation from the vmap run of part 2: {deviation:.1e}")
+assert deviation <= 1e-12
 
 # %% [markdown]
 # **What to take away.** An ensemble is one `jax.vmap` away: write the member as a function
