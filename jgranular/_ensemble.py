@@ -9,6 +9,8 @@ count (by repeating the last member) and the padding is cut off again.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,21 +54,28 @@ def ensemble(fn, *batched, mesh=None):
         raise ValueError(f"every leaf of the batched arguments needs the same leading axis; "
                          f"got sizes {sorted(map(str, sizes))}")
     (B,) = sizes
-    mapped = jax.vmap(fn)
     if mesh is None:
-        return jax.jit(mapped)(*batched)
+        return _compiled(fn, None)(*batched)
     if mesh == "auto":
         mesh = batch_mesh()
     if not isinstance(mesh, jax.sharding.Mesh) or len(mesh.axis_names) != 1:
         raise ValueError(f"mesh must be None, 'auto' or a 1-D jax.sharding.Mesh, got {mesh!r}")
-    (axis,) = mesh.axis_names
-    D = mesh.devices.size
-    pad = (-B) % D
+    pad = (-B) % mesh.devices.size
     if pad:
         batched = jax.tree_util.tree_map(
             lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), batched)
-    # check_vma=False: the members never communicate, and loop carries start from constants
-    sharded = jax.jit(jax.shard_map(mapped, mesh=mesh, in_specs=P(axis), out_specs=P(axis),
-                                    check_vma=False))
-    out = sharded(*batched)
+    out = _compiled(fn, mesh)(*batched)
     return jax.tree_util.tree_map(lambda x: x[:B], out) if pad else out
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(fn, mesh):
+    """One jitted (and, with a mesh, shard_mapped) vmap of ``fn`` per (fn, mesh): calling
+    :func:`ensemble` again with the same function does not recompile."""
+    mapped = jax.vmap(fn)
+    if mesh is None:
+        return jax.jit(mapped)
+    (axis,) = mesh.axis_names
+    # check_vma=False: the members never communicate, and loop carries start from constants
+    return jax.jit(jax.shard_map(mapped, mesh=mesh, in_specs=P(axis), out_specs=P(axis),
+                                 check_vma=False))
