@@ -1,10 +1,14 @@
 """Pool-adjacent-violators forward kernel (no autodiff: callers pass stop-gradient data).
 
-A plain stack PAV in ``lax.while_loop``; the tuned kernels replace it.
+A stack PAV in ``lax.while_loop``. Under ``vmap`` a data-dependent while loop would be batched
+by masking, every iteration touching the whole batch until the slowest row finishes (MODEL.md
+§6: seconds for B = 1024, N = 1000); ``custom_vmap`` instead routes a batch to ``lax.map``,
+one system after the other at the single-system speed.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -15,9 +19,25 @@ def pav(y, w, start=None):
     ``start[i]`` True forbids pooling element i with i − 1. Adjacent blocks merge when
     mean(left) ≥ mean(right), so the pools are maximal.
     """
-    n = y.shape[0]
     if start is None:
-        start = jnp.zeros((n,), bool)
+        start = jnp.zeros(y.shape, bool)
+    return _pav(y, w, start)
+
+
+@jax.custom_batching.custom_vmap
+def _pav(y, w, start):
+    return _pav_single(y, w, start)
+
+
+@_pav.def_vmap
+def _pav_batched(axis_size, in_batched, y, w, start):
+    args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+            for a, b in zip((y, w, start), in_batched)]
+    return lax.map(lambda a: _pav(*a), tuple(args)), (True, True)
+
+
+def _pav_single(y, w, start):
+    n = y.shape[0]
     start = start.at[0].set(True)
     # stack of blocks: weighted mean, total weight, first element. Carrying means (not sums
     # of w·y) keeps round-off relative to the spread inside a pool, not to its magnitude: a

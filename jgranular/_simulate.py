@@ -311,8 +311,8 @@ def _trajectory(save, X_t, U_free_t, starts_t, m, memory, outputs):
     if "U" in outputs or "Gamma" in outputs:
         # t = 0: right-limit velocity = tangent-cone projection in both memory models
         U_first = obs.pool_velocity(U_free_t[0], m, starts_t[0], "adhesion")
-        U_rest = lax.map(lambda a: obs.pool_velocity(a[0], m, a[1], memory),
-                         (U_free_t[1:], starts_t[1:]))
+        U_rest = jax.vmap(lambda u, s: obs.pool_velocity(u, m, s, memory))(
+            U_free_t[1:], starts_t[1:])
         U_t = jnp.concatenate([U_first[None], U_rest], axis=0)
         if "Gamma" in outputs:
             G_t = jax.vmap(lambda u, uf, s: obs.adhesion_potential(u, uf, m, s))(
