@@ -146,7 +146,8 @@ def eulerian(traj, scene):
 def momentum(traj, scene):
     """Total momentum Σ m U and Σ m U_free per frame ([T] each); they agree (projections
     conserve momentum)."""
-    return jnp.sum(scene.m * traj.U, axis=-1), jnp.sum(scene.m * traj.U_free, axis=-1)
+    m = jnp.broadcast_to(scene.m, jnp.shape(traj.U))  # [n] against [T, n]: no rank promotion
+    return jnp.sum(m * traj.U, axis=-1), jnp.sum(m * traj.U_free, axis=-1)
 
 
 def relative_density_excess(X, m, rho_max=None):

@@ -229,7 +229,7 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs):
     carry, _ = lax.scan(step, carry, (t0s, hs, slots))
     S_t, U_free_t, starts_t = carry[3][:T], carry[4][:T], carry[5][:T]
 
-    X_t = S_t + Xt
+    X_t = S_t + Xt[None, :]
     need_U = "U" in outputs or "Gamma" in outputs
     U_t = G_t = None
     if need_U:
