@@ -36,16 +36,65 @@ def block_mean(y, w, ids):
     return (_segment_sum(w * y, ids) / W)[ids]
 
 
+def _pav_accurate(y, w, start):
+    """``_pav.pav``; below float64, with each pool's mean re-summed in two levels.
+
+    The kernel keeps one running sum of w·y and of w per pool, so in float32 a pool of k
+    elements gets a mean wrong by up to ~k·eps relative (measured: 1e-3 at k = 1e5, where a
+    congested block of 1e5 particles then sits 1e-4 off, ten times its half-spacing, and the
+    particles beside the force's switch point feel the wrong sign: X off by 0.5 at t = 3).
+    Below float64 the mean is corrected by the weighted mean of the residuals y − S (as
+    small as the spread of the data in the pool, not as large as the data), summed first per
+    piece of a pool inside a chunk of ~sqrt(n) elements, then over the pieces, so no running
+    sum is longer than ~sqrt(n) terms (error ≲ 2·sqrt(n)·eps·spread + eps·|mean|). Where
+    the re-summed means of two neighbouring pools come out of order (the kernel's rounding
+    split a near-tie), a second PAV pass over the pools merges them, so the result stays
+    exactly non-decreasing. A merge the kernel's rounding made wrongly (true means apart by
+    less than its error) is not undone. float64 is returned exactly as the kernel computed it.
+    Cost in float32: about one more kernel run at n = 1e5, +10–30 µs at n = 1e3.
+    """
+    S, ids = _pav.pav(y, w, start)
+    n = y.shape[-1]
+    if jnp.finfo(S.dtype).bits >= 64 or n < 64:
+        return S, ids
+    chunk = 1 << ((n.bit_length() + 1) // 2)  # a power of two near sqrt(n)
+    piece = ids + jnp.arange(n, dtype=ids.dtype) // chunk  # pool ∩ chunk: sorted, some empty
+    lead = jnp.concatenate([jnp.ones((1,), bool), piece[1:] != piece[:-1]])
+    k = n + n // chunk + 1
+
+    def pool_sum(x):  # each piece's sum enters its pool once, at the piece's first element
+        x = jax.ops.segment_sum(x, piece, num_segments=k, indices_are_sorted=True)
+        x = jnp.where(lead, x[piece], jnp.zeros_like(x[piece]))  # adding 0 is exact
+        return jax.ops.segment_sum(x, ids, num_segments=n, indices_are_sorted=True)
+
+    # corrected two-pass mean: sum the residuals about the kernel's mean, which are as small
+    # as the spread of the data inside a pool rather than as large as the data
+    sw = pool_sum(w)
+    mean = S + (pool_sum(w * (y - S)) / jnp.where(sw > 0, sw, jnp.ones_like(sw)))[ids]  # [n]
+    seg = start.at[0].set(True)
+    new_pool = jnp.concatenate([jnp.zeros((1,), bool), ids[1:] != ids[:-1]])
+    inverted = jnp.any(new_pool[1:] & ~seg[1:] & (mean[1:] < mean[:-1]))
+
+    def remerge(_):
+        live = jnp.arange(n) <= ids[-1]
+        per_pool = jnp.zeros((n,), S.dtype).at[ids].set(mean)
+        pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
+        m2, ids2 = _pav.pav(per_pool, jnp.where(live, sw, jnp.zeros_like(sw)), pool_start)
+        return m2[ids], ids2[ids]
+
+    return lax.cond(inverted, remerge, lambda _: (mean, ids), None)
+
+
 @jax.custom_jvp
 def _isotonic_with_pools(y, w, start):
-    return _pav.pav(y, w, start)
+    return _pav_accurate(y, w, start)
 
 
 @_isotonic_with_pools.defjvp
 def _isotonic_jvp(primals, tangents):
     y, w, start = primals
     dy, dw, _ = tangents
-    S, ids = _pav.pav(y, w, start)
+    S, ids = _pav_accurate(y, w, start)
     W = _segment_sum(w, ids)
     W = jnp.where(W > 0, W, jnp.ones_like(W))
     dS = (_segment_sum(w * dy + dw * (y - S), ids) / W)[ids]
