@@ -11,6 +11,15 @@ import numpy as np
 __all__ = ["Scene", "two_blocks", "heterogeneous", "from_density"]
 
 
+def _is_weak(v):
+    """True for weakly typed values (Python numbers, jnp.asarray(1.0)): they follow the other
+    operand's dtype instead of promoting it."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return True
+    aval = getattr(v, "aval", None)
+    return bool(getattr(aval if aval is not None else v, "weak_type", False))
+
+
 def _is_concrete(*xs):
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
@@ -29,7 +38,13 @@ class Scene:
 
     All array attributes are pytree leaves, so a Scene can be differentiated (w.r.t. ``X0``,
     ``U0``) and vmapped. Concrete inputs are validated on construction (sorted, finite,
-    m > 0, ρ* > 0, spacing compatible with ρ*); traced inputs are not.
+    m > 0, ρ* > 0, spacing compatible with ρ*); traced inputs are not (see
+    ``simulate(..., validate="checkify")``).
+
+    ``project=True`` replaces X0 by its mass-weighted projection onto the admissible set
+    (``jg.project``) before validating: overlapping particles (initial density above ρ*)
+    are pushed apart by the least mass-weighted displacement, and an X0 out of order is put
+    in order the same way (as a sticky collision would). It works on traced inputs too.
 
     >>> import jgranular as jg
     >>> s = jg.Scene(m=[0.5, 0.5], X0=[0.0, 1.0], U0=[1.0, -1.0])
@@ -40,13 +55,18 @@ class Scene:
     __slots__ = ("m", "X0", "U0", "rho_max")
 
     def __init__(self, m, X0, U0, rho_max=None, *, project=False):
+        from ._projection import project as _project
+
         if _is_concrete(m, X0, U0, rho_max):
             m, X0, U0, rho_max = _checked_arrays(m, X0, U0, rho_max)
             if project:
-                from ._projection import project as _project
-
                 X0 = _project(X0, m, rho_max)
             validate_scene_values(m, X0, U0, rho_max)
+        else:  # traced: no value checks, but the same arrays and the same projection
+            m, X0, U0 = jnp.asarray(m), jnp.asarray(X0), jnp.asarray(U0)
+            rho_max = None if rho_max is None else jnp.asarray(rho_max)
+            if project:
+                X0 = _project(X0, m, rho_max)
         self.m, self.X0, self.U0, self.rho_max = m, X0, U0, rho_max
 
     @property
@@ -160,6 +180,78 @@ def validate_scene_values(m, X0, U0, rho_max):
                 "(initial density above rho_max); pass project=True to project X0 onto the "
                 "admissible set first"
             )
+
+
+def check_scene_structure(scene):
+    """Dtype and shape checks that need no values, so they hold for traced scenes too.
+
+    A Scene rebuilt by ``jax.tree_util`` (``tree_map``, ``tree_unflatten``) skips
+    ``__init__``; without these checks a float32 ``m`` beside a float64 ``X0`` reports a
+    false density violation and a wrong shape fails deep inside the scan.
+    """
+    fields = [("m", scene.m), ("X0", scene.X0), ("U0", scene.U0)]
+    if scene.rho_max is not None:
+        fields.append(("rho_max", scene.rho_max))
+    dtypes = {}
+    for name, v in fields:
+        if name == "rho_max" and isinstance(v, (int, float)) and not isinstance(v, bool):
+            continue  # a Python number: weakly typed, follows the scene
+        if not hasattr(v, "dtype") or not hasattr(v, "shape"):
+            raise TypeError(f"Scene.{name} must be an array, got {type(v).__name__}")
+        if not jnp.issubdtype(v.dtype, jnp.floating):
+            raise TypeError(f"Scene.{name} must be a float array, got dtype {v.dtype}")
+        if not (name == "rho_max" and _is_weak(v)):
+            dtypes[name] = np.dtype(v.dtype)
+    if len(set(dtypes.values())) > 1:
+        found = ", ".join(f"{k}: {v.name}" for k, v in dtypes.items())
+        raise TypeError(f"Scene arrays have mixed dtypes ({found}); cast them to one")
+    shape = np.shape(scene.X0)
+    if len(shape) != 1 or shape[0] < 1:
+        raise ValueError(f"Scene.X0 must be a non-empty 1-D array, got shape {shape}")
+    for name in ("m", "U0"):
+        if np.shape(getattr(scene, name)) != shape:
+            raise ValueError(
+                f"Scene.{name} must have the shape of X0 {shape}, got {np.shape(getattr(scene, name))}"
+            )
+    if scene.rho_max is not None and np.shape(scene.rho_max) not in ((), shape):
+        raise ValueError(
+            f"Scene.rho_max must be a scalar or have the shape of X0 {shape}, "
+            f"got {np.shape(scene.rho_max)}"
+        )
+
+
+def checkify_scene_values(m, X0, U0, rho_max):
+    """The checks of :func:`validate_scene_values` as ``jax.experimental.checkify`` checks,
+    for traced scenes (the caller must functionalize them with ``checkify.checkify``)."""
+    from jax.experimental import checkify
+
+    for name, a in (("m", m), ("X0", X0), ("U0", U0)):
+        bad = ~jnp.isfinite(a)
+        i = jnp.argmax(bad)
+        checkify.check(~jnp.any(bad), f"Scene.{name} must be finite; {name}[{{}}] = {{}}", i, a[i])
+    i = jnp.argmin(m)
+    checkify.check(jnp.all(m > 0), "Scene.m must be positive; m[{}] = {}", i, m[i])
+    if rho_max is not None:
+        r = jnp.reshape(rho_max, (-1,))
+        bad = jnp.isnan(r) | (r <= 0)
+        i = jnp.argmax(bad)
+        checkify.check(~jnp.any(bad), "Scene.rho_max must be positive (inf allowed); "
+                       "rho_max[{}] = {}", i, r[i])
+    if X0.shape[-1] > 1:
+        d = jnp.diff(X0)
+        i = jnp.argmin(d)
+        checkify.check(jnp.all(d >= 0), "Scene.X0 must be sorted; X0[{}] = {} > X0[{}] = {}",
+                       i, X0[i], i + 1, X0[i + 1])
+        w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X0.shape)
+        slack = d - 0.5 * (w[1:] + w[:-1])
+        finite_w = jnp.where(jnp.isfinite(w), w, jnp.zeros_like(w))
+        scale = jnp.max(jnp.abs(X0)) + jnp.sum(finite_w)
+        tol = 64 * jnp.finfo(X0.dtype).eps * jnp.maximum(scale, jnp.finfo(X0.dtype).tiny)
+        i = jnp.argmin(slack)
+        checkify.check(jnp.all(slack >= -tol),
+                       "Scene.X0 violates the maximal density: particles {} and {} are {} apart, "
+                       "less than the compressed spacing {} (initial density above rho_max)",
+                       i, i + 1, d[i], d[i] - slack[i])
 
 
 def _default_dtype(dtype):

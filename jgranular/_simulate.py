@@ -12,14 +12,25 @@ import numpy as np
 from jax import lax
 
 from . import _observables as obs
-from ._forces import QUADRATURES
+from ._forces import QUADRATURES, SwitchingForce
 from ._projection import compressed_map, isotonic_with_pools
-from ._scene import Scene, validate_scene_values
+from ._scene import (
+    Scene,
+    _is_weak,
+    check_scene_structure,
+    checkify_scene_values,
+    validate_scene_values,
+)
 
-__all__ = ["Trajectory", "simulate", "MEMORIES", "OUTPUTS"]
+__all__ = ["Trajectory", "simulate", "MEMORIES", "OUTPUTS", "VALIDATIONS"]
 
 MEMORIES = ("adhesion", "lagrangian")
 OUTPUTS = ("X", "U", "U_free", "Gamma")
+VALIDATIONS = ("eager", "checkify", "none")
+# one call's host-side plan: more steps than this would need GBs before the scan even starts
+MAX_STEPS = 10**8
+# saved values per field ([T, n]); beyond this, XLA buffers need 64-bit indexing and tens of GB
+MAX_SAVED = 2**31 - 1
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["t", "X", "U", "U_free", "Gamma"],
@@ -89,18 +100,69 @@ def time_grid(t_final, dt, save_at):
 def _check_number(value, name):
     if isinstance(value, jax.core.Tracer):
         raise TypeError(f"{name} must be a concrete number (it fixes the time grid), got a tracer")
-    if isinstance(value, bool):
+    if isinstance(value, (bool, str, bytes)) or getattr(value, "dtype", None) == bool:
         raise TypeError(f"{name} must be a real number, got {value!r}")
+    if np.ndim(value) != 0:
+        raise TypeError(f"{name} must be a scalar, got shape {np.shape(value)}")
     try:
         v = float(value)
     except (TypeError, ValueError):
         raise TypeError(f"{name} must be a real number, got {value!r}") from None
-    if np.ndim(value) != 0:
-        raise TypeError(f"{name} must be a scalar, got shape {np.shape(value)}")
     return v
 
 
-def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs):
+def _force_leaves(force):
+    """(name, leaf) pairs of a force pytree, named as the user wrote them."""
+    if isinstance(force, SwitchingForce):
+        return [(f"force.{k}", getattr(force, k)) for k in ("alpha", "t_star", "x_switch")]
+    base = "force.params" if hasattr(force, "params") else "force"
+    tree = force.params if hasattr(force, "params") else force
+    return [(base + jax.tree_util.keystr(path), leaf)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def _check_force(force, dtype, validate):
+    """Shapes and dtypes of a SwitchingForce (static), then NaN (and α = ±inf) in any leaf."""
+    leaves = _force_leaves(force)
+    if isinstance(force, SwitchingForce):
+        for name, v in leaves:
+            if np.ndim(v) != 0:
+                raise ValueError(f"{name} must be a scalar, got shape {np.shape(v)}")
+            vdt = jnp.result_type(v)
+            if not (jnp.issubdtype(vdt, jnp.floating) or jnp.issubdtype(vdt, jnp.integer)):
+                raise TypeError(f"{name} must be a real number, got dtype {vdt}")
+            if (jnp.issubdtype(vdt, jnp.floating) and not _is_weak(v)
+                    and vdt != dtype):
+                raise TypeError(
+                    f"{name} has dtype {np.dtype(vdt).name} but the scene is "
+                    f"{np.dtype(dtype).name}; cast one of them (or pass a Python float, "
+                    "which follows the scene)"
+                )
+    if validate == "none":
+        return
+    for name, v in leaves:
+        if not hasattr(v, "dtype") and not isinstance(v, (int, float)):
+            continue
+        if isinstance(v, jax.core.Tracer):
+            if validate == "checkify" and jnp.issubdtype(v.dtype, jnp.floating):
+                from jax.experimental import checkify
+
+                ok = jnp.all(jnp.isfinite(v)) if name == "force.alpha" else ~jnp.any(jnp.isnan(v))
+                checkify.check(ok, f"{name} must be {'finite' if name == 'force.alpha' else 'not NaN'}"
+                               ", got {}", v)
+            continue
+        a = np.asarray(v)
+        if a.dtype.kind != "f":
+            continue
+        if np.isnan(a).any() or (name == "force.alpha" and not np.isfinite(a).all()):
+            kind = "finite" if name == "force.alpha" else "not NaN"
+            raise ValueError(f"{name} must be {kind}, got {a if a.ndim else float(a)}")
+
+
+def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
+                validate="eager"):
+    if validate not in VALIDATIONS:
+        raise ValueError(f"validate must be one of {VALIDATIONS}, got {validate!r}")
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a jgranular.Scene, got {type(scene).__name__}")
     if not callable(getattr(force, "step", None)):
@@ -127,7 +189,12 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs)
     if save_at is not None:
         if isinstance(save_at, jax.core.Tracer):
             raise TypeError("save_at must be concrete (it fixes the time grid), got a tracer")
-        arr = np.atleast_1d(np.asarray(save_at, dtype=np.float64))
+        if isinstance(save_at, (str, bytes)):
+            raise TypeError(f"save_at must be a sequence of times, got {save_at!r}")
+        try:
+            arr = np.atleast_1d(np.asarray(save_at, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise TypeError(f"save_at must be a sequence of real times, got {save_at!r}") from None
         if arr.ndim != 1 or arr.size == 0:
             raise ValueError(f"save_at must be a non-empty 1-D sequence of times, got {save_at!r}")
         if not np.all(np.isfinite(arr)):
@@ -137,14 +204,31 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs)
         if arr[0] < 0 or arr[-1] > t_final * (1 + 1e-12):
             raise ValueError(f"save_at must lie in [0, t_final = {t_final}], got {arr}")
         save_at = np.minimum(arr, t_final)
+    steps = t_final / dt + (0 if save_at is None else save_at.size)
+    if steps > MAX_STEPS:
+        raise ValueError(
+            f"t_final / dt = {t_final:g} / {dt:g} asks for {steps:.3g} steps, more than "
+            f"{MAX_STEPS:.0e} in one call; use a larger dt"
+        )
+    check_scene_structure(scene)
+    frames = (math.ceil(t_final / dt) + 1) if save_at is None else save_at.size + 1
+    if frames * scene.n > MAX_SAVED:
+        raise ValueError(
+            f"saving {frames} frames of {scene.n} particles is {frames * scene.n:.3g} values per "
+            f"field, more than {MAX_SAVED:.3g}; pass save_at= with fewer times"
+        )
+    _check_force(force, scene.dtype, validate)
     leaves = jax.tree_util.tree_leaves(scene)
-    if all(not isinstance(x, jax.core.Tracer) for x in leaves):
-        validate_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
+    if validate != "none":
+        if all(not isinstance(x, jax.core.Tracer) for x in leaves):
+            validate_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
+        elif validate == "checkify":
+            checkify_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
     return t_final, dt, save_at, outputs
 
 
 def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quadrature="exact",
-             outputs=OUTPUTS):
+             outputs=OUTPUTS, validate="eager"):
     """Simulate the granular flow with memory effects.
 
     One step from t_n to t_{n+1} = t_n + h: free flight with f frozen at X_n, then the
@@ -163,6 +247,14 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
     Save times are landed on exactly: each interval between two save times is cut into equal
     steps no longer than ``dt``.
 
+    Initial data: ``U_free`` starts at ``scene.U0`` as given (the paper's Ū_free(0) = ū);
+    ``U`` at t = 0 is its projection onto the tangent cone at X0 (non-decreasing on each
+    congested zone), and ``Gamma`` at t = 0 is the initial adhesion potential
+    Γ_0 = Σ m (U(0) − U0) of the paper's remark on initial data. An inadmissible U0
+    (compressing a congested zone) is therefore remembered: the zone stays stuck until the
+    force has undone it. To forget it instead, start from the projected velocity:
+    ``scene.replace(U0=simulate(scene, force, 0.0, 1.0).U[0])``.
+
     The whole run is one jit-compiled ``lax.scan`` (compiled once per shape and option set).
     Differentiable with ``jax.grad``/``jax.vjp`` and ``jax.jvp``/``jax.jacfwd`` w.r.t.
     ``scene.X0``, ``scene.U0`` and the force's leaves; ``jax.vmap`` over scenes or forces works.
@@ -177,6 +269,14 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
       quadrature: "exact", "left" or "midpoint".
       outputs: the fields to compute; others come back None (a run for X only skips the U and
         Γ work).
+      validate: value checks on the scene and the force (finite, m > 0, ρ* > 0, X0 sorted and
+        admissible, no NaN in force leaves). ``"eager"`` (default): on concrete inputs, with a
+        ValueError naming the field and the value; traced inputs (inside ``jit``/``vmap``/
+        ``grad``) pass unchecked. ``"checkify"``: the same, plus, for traced inputs,
+        ``jax.experimental.checkify`` checks; the caller must then functionalize the call,
+        ``err, traj = checkify.checkify(jax.jit(run))(scene); err.throw()``; under a plain
+        ``vmap`` (no ``jit`` around it) they raise at once. ``"none"``: skip the value checks
+        (argument, dtype and shape checks always run, traced or not: they guard the trace).
 
     Returns:
       :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n].
@@ -188,7 +288,7 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
     (3, 200)
     """
     t_final, dt, save_at, outputs = _check_args(scene, force, t_final, dt, save_at, memory,
-                                                quadrature, outputs)
+                                                quadrature, outputs, validate)
     save, t0, h, slot = time_grid(t_final, dt, save_at)
     dtype = scene.dtype
     plan = (jnp.asarray(save, dtype), jnp.asarray(t0, dtype), jnp.asarray(h, dtype),
