@@ -1,6 +1,10 @@
 """Command line: ``jgranular reproduce | simulate | fit | bench``.
 
-Bad arguments exit with code 2 and one line on stderr (no traceback).
+Bad arguments exit with code 2 and one line on stderr (no traceback): argparse errors,
+:class:`UsageError`, and the ValueError/TypeError the library raises on bad input (it
+validates before tracing, so these are input errors), and OSError (a missing or unwritable
+file). Anything else is a bug and keeps its traceback; set JGRANULAR_TRACEBACK=1 to see
+the traceback of the input errors too.
 """
 
 from __future__ import annotations
@@ -8,7 +12,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
+
+from ._io import atomic_write as atomic_write  # re-exported: commands write through it
 
 
 class UsageError(Exception):
@@ -25,25 +30,6 @@ def _floats(text):
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-
-
-def atomic_write(path, write):
-    """Write a file through a temporary file in the same folder and a rename: after an error
-    or Ctrl-C no partial file is left at ``path``. ``write(fileobj)`` writes the content."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def build_parser():
@@ -86,6 +72,7 @@ def build_parser():
 
 def main(argv=None):
     parser = build_parser()
+    args = None
     try:
         args = parser.parse_args(argv)
         if args.command == "reproduce":
@@ -103,12 +90,22 @@ def main(argv=None):
         elif args.command == "bench":
             _bench(args)
     except UsageError as e:
-        print(str(e), file=sys.stderr)
+        print(_one_line(str(e)), file=sys.stderr)
+        return 2
+    except (ValueError, TypeError, OSError) as e:
+        if os.environ.get("JGRANULAR_TRACEBACK"):
+            raise
+        prog = f"jgranular {args.command}" if args is not None else "jgranular"
+        print(_one_line(f"{prog}: error: {e}"), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("jgranular: interrupted", file=sys.stderr)
         return 130
     return 0
+
+
+def _one_line(text):
+    return " ".join(str(text).split())
 
 
 def _bench(args):
