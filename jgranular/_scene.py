@@ -11,6 +11,19 @@ import numpy as np
 __all__ = ["Scene", "two_blocks", "heterogeneous", "from_density"]
 
 
+def _project(X0, m, rho_max):
+    """``jg.project``, jit-compiled (op by op, the first call took seconds)."""
+    global _project_jit
+    if _project_jit is None:
+        from ._projection import project
+
+        _project_jit = jax.jit(project)
+    return _project_jit(X0, m, rho_max)
+
+
+_project_jit = None
+
+
 def _is_weak(v):
     """True for weakly typed values (Python numbers, jnp.asarray(1.0)): they follow the other
     operand's dtype instead of promoting it."""
@@ -55,8 +68,6 @@ class Scene:
     __slots__ = ("m", "X0", "U0", "rho_max")
 
     def __init__(self, m, X0, U0, rho_max=None, *, project=False):
-        from ._projection import project as _project
-
         if _is_concrete(m, X0, U0, rho_max):
             m, X0, U0, rho_max = _checked_arrays(m, X0, U0, rho_max)
             if project:
@@ -347,7 +358,7 @@ def _midpoint_quantiles(rho0, a, b, n, grid=4096):
     return x, total
 
 
-def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None):
+def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None, project=False):
     """Equal-mass particles at the midpoint quantiles of a density ρ0 on ``support``.
 
     Args:
@@ -358,6 +369,11 @@ def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None):
       rho_max: ρ*: None (1), a scalar, a callable ρ*0(x) (sampled at the initial positions
         and carried by the particles), or an array [n].
       dtype: float dtype (default: JAX's default float).
+      project: project the positions onto the admissible set (``Scene(..., project=True)``).
+        Needed for a density equal to ρ* (a fully congested start): the midpoint quantiles
+        and the compressed spacing (m/ρ*_i + m/ρ*_{i+1})/2, with ρ* sampled at the
+        particles, differ at second order, so some neighbours come out closer than allowed
+        (by ~1e-6 relative at n = 1000) and the Scene is rejected without it.
 
     >>> import jgranular as jg
     >>> s = jg.from_density(lambda x: 0.5 + 0 * x, (0.0, 1.0), 10)
@@ -388,7 +404,8 @@ def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None):
     rho = sample(rho_max, "rho_max")
     dt = _default_dtype(dtype)
     rho = None if rho is None else jnp.asarray(rho, dt)
-    return Scene(jnp.asarray(m, dt), jnp.asarray(X0, dt), jnp.asarray(U0, dt), rho)
+    return Scene(jnp.asarray(m, dt), jnp.asarray(X0, dt), jnp.asarray(U0, dt), rho,
+                 project=project)
 
 
 def heterogeneous_rho_max(x):
