@@ -206,8 +206,14 @@ def test_save_trajectory_leaves_nothing_when_numpy_fails_mid_write(tmp_path, mon
 
 @pytest.fixture(scope="module")
 def run64():
+    """Two blocks in free flight (before contact), as simulate gives them: no compilation."""
     s = jg.two_blocks(12)
-    return s, jg.simulate(s, jg.SwitchingForce(0.5, 1.0), 1.0, 0.25)
+    t = np.linspace(0.0, 0.5, 5)
+    sigma = np.where(np.asarray(s.X0) < 0, 1.0, -1.0)
+    X = np.asarray(s.X0) + sigma * 0.25 * t[:, None] ** 2
+    U = sigma * 0.5 * t[:, None]
+    return s, jg.Trajectory(t=jnp.asarray(t), X=jnp.asarray(X), U=jnp.asarray(U),
+                            U_free=jnp.asarray(U), Gamma=jnp.zeros_like(jnp.asarray(X)))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
