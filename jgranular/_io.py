@@ -96,7 +96,8 @@ def _validated(arrays, source):
     for k in keys:
         v = arrays[k]
         if v.dtype.kind != "f":
-            raise ValueError(f"{source}: '{k}' must be a real floating-point array, got dtype {v.dtype}")
+            raise ValueError(
+                f"{source}: '{k}' must be a real floating-point array, got dtype {v.dtype}")
     dtype = arrays["X"].dtype
     a = {k: np.asarray(arrays[k], dtype) for k in keys}
     t, X = a["t"], a["X"]
@@ -108,7 +109,8 @@ def _validated(arrays, source):
     expected = {k: (t.size, n) for k in _FRAMES} | {"m": (n,), "X0": (n,), "U0": (n,)}
     for k, shape in expected.items():
         if k in a and a[k].shape != shape:
-            raise ValueError(f"{source}: '{k}' must have shape {list(shape)}, got {list(a[k].shape)}")
+            raise ValueError(
+                f"{source}: '{k}' must have shape {list(shape)}, got {list(a[k].shape)}")
     if "rho_max" in a and a["rho_max"].shape not in ((), (n,)):
         raise ValueError(f"{source}: 'rho_max' must be a scalar or have shape [{n}], "
                          f"got {list(a['rho_max'].shape)}")

@@ -220,10 +220,9 @@ def check_scene_structure(scene):
     if len(shape) != 1 or shape[0] < 1:
         raise ValueError(f"Scene.X0 must be a non-empty 1-D array, got shape {shape}")
     for name in ("m", "U0"):
-        if np.shape(getattr(scene, name)) != shape:
-            raise ValueError(
-                f"Scene.{name} must have the shape of X0 {shape}, got {np.shape(getattr(scene, name))}"
-            )
+        got = np.shape(getattr(scene, name))
+        if got != shape:
+            raise ValueError(f"Scene.{name} must have the shape of X0 {shape}, got {got}")
     if scene.rho_max is not None and np.shape(scene.rho_max) not in ((), shape):
         raise ValueError(
             f"Scene.rho_max must be a scalar or have the shape of X0 {shape}, "

@@ -100,7 +100,7 @@ def time_grid(t_final, dt, save_at):
 def _check_number(value, name):
     if isinstance(value, jax.core.Tracer):
         raise TypeError(f"{name} must be a concrete number (it fixes the time grid), got a tracer")
-    if isinstance(value, (bool, str, bytes)) or getattr(value, "dtype", None) == bool:
+    if isinstance(value, (bool, str, bytes)) or np.dtype(getattr(value, "dtype", float)) == bool:
         raise TypeError(f"{name} must be a real number, got {value!r}")
     if np.ndim(value) != 0:
         raise TypeError(f"{name} must be a scalar, got shape {np.shape(value)}")
@@ -147,9 +147,10 @@ def _check_force(force, dtype, validate):
             if validate == "checkify" and jnp.issubdtype(v.dtype, jnp.floating):
                 from jax.experimental import checkify
 
-                ok = jnp.all(jnp.isfinite(v)) if name == "force.alpha" else ~jnp.any(jnp.isnan(v))
-                checkify.check(ok, f"{name} must be {'finite' if name == 'force.alpha' else 'not NaN'}"
-                               ", got {}", v)
+                alpha = name == "force.alpha"
+                ok = jnp.all(jnp.isfinite(v)) if alpha else ~jnp.any(jnp.isnan(v))
+                kind = "finite" if alpha else "not NaN"
+                checkify.check(ok, f"{name} must be {kind}, got {{}}", v)
             continue
         a = np.asarray(v)
         if a.dtype.kind != "f":
