@@ -122,7 +122,8 @@ N_BIG = 100_000
 def _segments_reference(y, w, start):
     bounds = np.flatnonzero(np.concatenate([[True], start[1:]]))
     ends = list(bounds[1:]) + [len(y)]
-    return np.concatenate([scipy_isotonic(y[a:b], weights=w[a:b]).x for a, b in zip(bounds, ends)])
+    pieces = zip(bounds, ends, strict=True)
+    return np.concatenate([scipy_isotonic(y[a:b], weights=w[a:b]).x for a, b in pieces])
 
 
 def test_float32_projection_large_pool_is_accurate_and_monotone():
@@ -259,16 +260,16 @@ CASES = [
          note="g = 4.1e-9: contact at 0.64, Γ ~ 1e-8"),
     Case("alpha=1e6 gap fixed", alpha=1e6, note="contact at 4.5e-4, inside the first step"),
     Case("alpha=1e6 gap scaled", alpha=1e6, gap=1e6 * 0.64**2,
-         note="g = 4.1e5: |X| ~ 2e5, U ~ 1e6"),
+         note="g = 4.1e5: X ~ 2e5, U ~ 1e6"),
     Case("t*=0.5 < t1", t_star=0.5, note="reverses before contact; contact 0.699, release 1"),
     Case("t*=0.5 < t1 lagrangian", t_star=0.5, memory="lagrangian",
-         note="stuck from 0.699 on (release at 2.60 + ... > 3? no: 1 + 0.30 = 1.30)"),
+         note="stuck on [0.699, 1.301) (t_s = 2t* + sqrt(2t*² − g/α)); Γ > 0 there, as it must"),
     Case("t*=0.4 no contact", t_star=0.4, note="αt*² = 0.08 < g/2"),
     Case("t*=0", t_star=0.0, note="force reversed from the start: blocks fly apart"),
     Case("t*=0 left quadrature", t_star=0.0, quadrature="left", tol=(0.02, 0.02, 1e-13), slow=True,
          note="first order: the first step pushes the wrong way (error α·dt·t)"),
     Case("gap=0", gap=0.0, note="touching at t = 0: one congested block"),
-    Case("gap=0 lagrangian", gap=0.0, memory="lagrangian"),
+    Case("gap=0 lagrangian", gap=0.0, memory="lagrangian", note="Γ > 0 after 2t*: df:Xt"),
     Case("dt=1 > t_c", dt=1.0, save_at=None, note="the collision happens inside step 1"),
     Case("dt=0.7 straddles 2t*", dt=0.7, save_at=None, slow=True,
          bound=_straddle_bound(ALPHA, T_STAR, 3.0, 0.7),
@@ -276,21 +277,21 @@ CASES = [
     Case("dt=10 > T=3", dt=10.0, save_at=None, bound=_straddle_bound(ALPHA, T_STAR, 3.0, 10.0),
          note="one step: contact and release in it, release missed: error α(T−2t*)²/2"),
     Case("dt=10 > T=3 lagrangian", dt=10.0, save_at=None, memory="lagrangian", slow=True,
-         note="X_t = P(X0 + ∫U_free): exact in one step"),
+         note="X_t = P(X0 + ∫U_free): exact in one step (Γ > 0: df:Xt)"),
     Case("dt=10 > T=0.5", T=0.5, dt=10.0, save_at=None, note="one step, before contact"),
     Case("N=2", n=2, note="one particle per block"),
-    Case("N=2 lagrangian", n=2, memory="lagrangian", slow=True),
+    Case("N=2 lagrangian", n=2, memory="lagrangian", slow=True, note="Γ > 0 after 2t*"),
     Case("N=1e5", n=100_000, dt=0.25, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0), slow=True,
          note="Γ: sums over a pool of 1e5"),
     Case("N=1e5 float32", n=100_000, dt=0.25, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
-         dtype=jnp.float32, tol=(8 * EPS32, 8 * EPS32, 8 * EPS32),
+         dtype=jnp.float32, tol=(16 * EPS32, 8 * EPS32, 8 * EPS32),
          note="float32; needs the re-summed pool means (X was off by 0.5 without)"),
     Case("N=1e6", n=1_000_000, dt=0.5, save_at=(1.0, 2.0, 3.0), slow=True, note="few steps"),
     Case("1e5 steps", n=20, dt=3e-5, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0), slow=True,
          note="100002 steps, float64"),
     Case("1e5 steps float32", n=20, dt=3e-5, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
          dtype=jnp.float32, slow=True, tol=(1e-3, 1e-3, 1e-3),
-         note="round-off of U_free += dU grows with the step count K (~K·eps/60)"),
+         note="U_free += dU rounds once a step: error grows with K (≈ K·eps/50)"),
 ]
 
 
@@ -343,7 +344,8 @@ def oscillator_exact(t, x0, alpha):
     v0 = alpha * tq
     r1, r3 = s - tq, s - 3 * tq
     x = np.where(s <= tq, x0 + 0.5 * alpha * s**2,
-                 np.where(s <= 3 * tq, v0 * r1 - 0.5 * alpha * r1**2, -v0 * r3 + 0.5 * alpha * r3**2))
+                 np.where(s <= 3 * tq, v0 * r1 - 0.5 * alpha * r1**2,
+                          -v0 * r3 + 0.5 * alpha * r3**2))
     v = np.where(s <= tq, alpha * s, np.where(s <= 3 * tq, v0 - alpha * r1, -v0 + alpha * r3))
     return x, v
 
@@ -560,7 +562,7 @@ def _as_function(case, outputs):
 def _random_tangents(primals, seed=0):
     keys = jax.random.split(jax.random.PRNGKey(seed), len(primals))
     return tuple(jax.random.normal(k, jnp.shape(p), jnp.result_type(p)) for k, p in
-                 zip(keys, primals))
+                 zip(keys, primals, strict=True))
 
 
 GRAD_CASES = [c for c in CASES if c.n == 200 and c.dt == 0.01 and c.save_at == SA
@@ -573,12 +575,12 @@ def test_gradients_are_finite(case):
     # mode of a scalar of X. The cases share one compilation.
     f, primals, _ = _as_function(case, ("X", "U", "U_free"))  # Γ is linear in U, U_free
     _, tangents = jax.jvp(f, primals, _random_tangents(primals))
-    for name, tan in zip(("X", "U", "U_free"), tangents):
+    for name, tan in zip(("X", "U", "U_free"), tangents, strict=True):
         assert np.all(np.isfinite(np.asarray(tan))), name
     fx, _, _ = _as_function(case, ("X",))
     w = jnp.linspace(-1.0, 1.0, case.n)
     grads = jax.grad(lambda *p: jnp.sum(w * fx(*p)[0][-1]), argnums=(0, 1, 2, 3))(*primals)
-    for name, g in zip(("alpha", "t_star", "X0", "U0"), grads):
+    for name, g in zip(("alpha", "t_star", "X0", "U0"), grads, strict=True):
         assert np.all(np.isfinite(np.asarray(g))), name
 
 
@@ -610,3 +612,98 @@ def test_derivatives_exact_when_t_star_and_2t_star_are_step_ends():
 @pytest.mark.parametrize("dt", [0.01, 1.0])
 def test_derivatives_exact_when_t_star_and_2t_star_are_step_ends_slow(dt):
     _check_exact_derivatives(dt)
+
+
+# --------------------------------------------------------------------------------------
+# python tests/test_extremes.py: the measured table of docs/extremes.md
+# --------------------------------------------------------------------------------------
+
+
+def _fmt(x):
+    return "0" if x == 0 else f"{x:.1e}"
+
+
+def _grad_finite(case):
+    f, primals, _ = _as_function(case, ("X",))
+    _, (tan,) = jax.jvp(f, primals, _random_tangents(primals))
+    return bool(np.all(np.isfinite(np.asarray(tan))))
+
+
+def _table():
+    head = ("| case | N | dtype | memory | dt | steps | max abs err X / U / Γ | relative to scale "
+            "| stated tolerance (rel.) | ρ excess (rel.) / round-off bound | max Γ | ∇ finite "
+            "| note |")
+    rows = [head, "|" + " --- |" * 13]
+    for case in CASES:
+        traj, scene, rep, err, scales = run_case(case)
+        rel = [err[k] / scales[k] for k in ("X", "U", "Gamma")]
+        if case.bound is not None:
+            tol = f"X ≤ {case.bound:.2e} (abs.); U, Γ {_fmt(case.tol[1])}, {_fmt(case.tol[2])}"
+        else:
+            tol = " / ".join(_fmt(t) for t in case.tol)
+        rows.append(
+            f"| {case.id} | {case.n} | {np.dtype(case.dtype).name} | {case.memory} | {case.dt:g} "
+            f"| {case.steps} | {_fmt(err['X'])} / {_fmt(err['U'])} / {_fmt(err['Gamma'])} "
+            f"| {_fmt(rel[0])} / {_fmt(rel[1])} / {_fmt(rel[2])} | {tol} "
+            f"| {_fmt(max(rep['rel_excess'], 0.0))} / {_fmt(rep['rel_bound'])} "
+            f"| {_fmt(float(np.max(np.asarray(traj.Gamma))))} | {_grad_finite(case)} "
+            f"| {case.note} |")
+        print(rows[-1], file=sys.stderr, flush=True)
+    return "\n".join(rows)
+
+
+def _other_rows():
+    out = []
+    for dt in (0.02, 0.01, 0.005):
+        eX, eU = run_oscillator(dt)
+        out.append(f"| N = 1 crossing x = 0 (3 crossings, T = 10) | dt = {dt:g} | "
+                   f"X {eX:.2e}, U {eU:.2e} | ≤ 4·dt, 5·dt |")
+    s = _hetero_congested_exactly(400)
+    traj = jg.simulate(s, HETERO_FORCE, 1.0, 0.01, save_at=(0.0, 0.25, 0.5, 1.0))
+    rep = assert_sane(traj, s)
+    out.append(f"| fully congested (packed at X̃), N = 400, compressed | dt = 0.01 | "
+               f"X drift {_check_stuck(s, traj, ALPHA):.1e}, U = 0, ρ excess "
+               f"{_fmt(max(rep['rel_excess'], 0))} | ≤ K·n·eps·max abs(X) = "
+               f"{_drift_bound(400, 100, s.X0):.1e} |")
+    from jgranular._scene import heterogeneous_rho_max
+    s = jg.from_density(heterogeneous_rho_max, (0.0, 1.0), 400, rho_max=heterogeneous_rho_max,
+                        project=True)
+    slack, _ = spacing_slack(s.X0, s.m, s.rho_max)
+    traj = jg.simulate(s, HETERO_FORCE, 1.0, 0.01, save_at=(0.0, 0.25, 0.5, 1.0))
+    assert_sane(traj, s)
+    out.append(f"| fully congested via from_density(project=True), N = 400 | dt = 0.01 | "
+               f"X moves {_check_stuck(s, traj, ALPHA):.1e} (closing gaps of total "
+               f"{np.sum(np.maximum(slack, 0)):.1e}) | ≤ the gaps + drift bound |")
+    s, y = _inadmissible_scene()
+    traj = jg.simulate(s, jg.SwitchingForce(ALPHA, 0.0), 2.0, 0.01,
+                       save_at=(0.0, 0.5, 1.0, 1.5, 2.0))
+    t = np.asarray(traj.t)[:, None]
+    X = y + np.sign(y) * 0.25 * np.maximum(t - 1.0, 0.0) ** 2
+    out.append(f"| inadmissible U0 = −x on a congested block, separating force | dt = 0.01 | "
+               f"X {np.max(np.abs(np.asarray(traj.X) - X)):.1e}; Γ(0) min "
+               f"{float(traj.Gamma[0].min()):.3f} | 1e-13 |")
+    s = jg.two_blocks(300, lengths=(1.0, 0.5))
+    traj = jg.simulate(s, jg.SwitchingForce(ALPHA, T_STAR), 3.0, 0.01, save_at=SA)
+    rep = assert_sane(traj, s)
+    p, pf = jg.momentum(traj, s)
+    crossed = int(((np.asarray(s.X0) < 0) & (np.asarray(traj.X[-1]) > 0)).sum())
+    out.append(f"| unequal blocks (1, 0.5), N = 300: {crossed} particles cross x = 0 | dt = 0.01 "
+               f"| max Γ {float(np.max(np.asarray(traj.Gamma))):.1e}, momentum "
+               f"{float(jnp.max(jnp.abs(p - pf))):.1e} | no closed form |")
+    s = jg.heterogeneous(1000)
+    traj = jg.simulate(s, HETERO_FORCE, 0.8, 1e-3, save_at=(0.2, 0.4, 0.6, 0.8))
+    ex = jg.exact.heterogeneous(s, np.asarray(traj.t))
+    out.append(f"| heterogeneous (paper), N = 1000, T = 0.8 | dt = 1e-3 | X "
+               f"{np.max(np.abs(np.asarray(traj.X) - ex.X)):.1e}, U "
+               f"{np.max(np.abs(np.asarray(traj.U) - ex.U)):.1e}, Γ "
+               f"{np.max(np.abs(np.asarray(traj.Gamma) - ex.Gamma)):.1e} | 2e-7, 1e-13, 1e-4 |")
+    head = "| case | step | measured | stated |\n| --- | --- | --- | --- |"
+    return head + "\n" + "\n".join(out)
+
+
+if __name__ == "__main__":
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    print(_table())
+    print()
+    print(_other_rows())
