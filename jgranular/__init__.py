@@ -6,6 +6,8 @@ effects (Perrin & Westdickenberg).
 """
 
 from . import exact as exact
+from ._ensemble import batch_mesh as batch_mesh
+from ._ensemble import ensemble as ensemble
 from ._forces import FunctionForce as FunctionForce
 from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
@@ -20,5 +22,8 @@ from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
+from .inverse import FitResult as FitResult
+from .inverse import fit as fit
+from .inverse import loss_landscape as loss_landscape
 
 __version__ = "0.1.0"

@@ -37,14 +37,18 @@ def contact_starts(S, m, rho_max=None):
 
 
 def _segmented_cumsum(x, starts):
-    """Cumulative sum along the last axis that restarts at every True in ``starts``."""
+    """Cumulative sum of a [n] vector that restarts at every True in ``starts``.
 
-    def combine(a, b):
-        va, fa = a
-        vb, fb = b
-        return jnp.where(fb, vb, va + vb), fa | fb
+    A sequential scan over the elements: exact restarts, and under ``vmap`` (over frames or
+    ensembles) each iteration is one vector operation across the batch.
+    """
 
-    return lax.associative_scan(combine, (x, starts), axis=x.ndim - 1)[0]
+    def body(acc, xs):
+        xi, si = xs
+        acc = jnp.where(si, xi, acc + xi)
+        return acc, acc
+
+    return lax.scan(body, jnp.zeros((), x.dtype), (x, starts))[1]
 
 
 def pool_velocity(U_free, m, starts, memory):
@@ -60,14 +64,15 @@ def pool_velocity(U_free, m, starts, memory):
         U = isotonic_with_pools(U_free, m, starts)[0]
     else:
         U = block_mean(U_free, m, ids)
-    return jnp.where(congested(ids), U, U_free)
+    return jnp.where(congested(starts), U, U_free)
 
 
-def congested(ids):
-    """True for particles whose pool holds more than one particle."""
-    size = jax.ops.segment_sum(jnp.ones_like(ids), ids, num_segments=ids.shape[-1],
-                               indices_are_sorted=True)
-    return size[ids] > 1
+def congested(starts):
+    """True for particles whose pool holds more than one particle, from the pool-start flags
+    (no scatter, no cumsum: a particle is alone iff it and its right neighbour both start a
+    pool)."""
+    nxt = jnp.concatenate([starts[..., 1:], jnp.ones(starts.shape[:-1] + (1,), bool)], axis=-1)
+    return ~(starts & nxt)
 
 
 def adhesion_potential(U, U_free, m, starts):
@@ -77,7 +82,7 @@ def adhesion_potential(U, U_free, m, starts):
     the next); Γ is exactly 0 off congested pools.
     """
     G = _segmented_cumsum(m * (U - U_free), starts)
-    return jnp.where(congested(ids_from_starts(starts)), G, jnp.zeros_like(G))
+    return jnp.where(congested(starts), G, jnp.zeros_like(G))
 
 
 class EulerianFields(NamedTuple):
@@ -103,8 +108,9 @@ def cell_edges(X, m, rho_max=None):
     The outer half-cells of the first and last particle mirror their inner halves.
     Returns (left edge of cell 0 [...], right edges [..., n]).
     """
-    w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
-    wf = jnp.where(jnp.isfinite(w), w, 1.0)  # sticky particles: split gaps in half
+    w = jnp.broadcast_to(m, X.shape)
+    w = w if rho_max is None else w / jnp.broadcast_to(rho_max, X.shape)
+    wf = jnp.where(w > 0, w, 1.0)  # sticky particles (w = m/inf = 0): split gaps in half
     frac = wf[..., :-1] / (wf[..., :-1] + wf[..., 1:])
     inner = X[..., :-1] + frac * (X[..., 1:] - X[..., :-1])
     if X.shape[-1] == 1:
@@ -132,7 +138,7 @@ def eulerian(traj, scene):
     >>> f.rho.shape
     (11, 20)
     """
-    X = traj.X
+    X = jnp.asarray(traj.X)  # canonical dtype (a float64 numpy exact solution without x64)
     m = jnp.broadcast_to(scene.m, X.shape)
     left, edges = cell_edges(X, m, scene.rho_max)
     lefts = jnp.concatenate([left[..., None], edges[..., :-1]], axis=-1)
@@ -140,13 +146,14 @@ def eulerian(traj, scene):
     rho_max = jnp.broadcast_to(
         jnp.ones((), X.dtype) if scene.rho_max is None else scene.rho_max, X.shape
     )
-    return EulerianFields(X, left, edges, rho, rho_max, traj.U, traj.Gamma)
+    U, G = jnp.asarray(traj.U), jnp.asarray(traj.Gamma)
+    return EulerianFields(X, left, edges, rho, rho_max, U, G)
 
 
 def momentum(traj, scene):
     """Total momentum Σ m U and Σ m U_free per frame ([T] each); they agree (projections
     conserve momentum)."""
-    m = jnp.broadcast_to(scene.m, jnp.shape(traj.U))  # [n] against [T, n]: no rank promotion
+    m = jnp.broadcast_to(scene.m, traj.U.shape)
     return jnp.sum(m * traj.U, axis=-1), jnp.sum(m * traj.U_free, axis=-1)
 
 
@@ -154,4 +161,8 @@ def relative_density_excess(X, m, rho_max=None):
     """max over neighbour pairs of ρ_{i+1/2}/ρ*_{i+1/2} − 1 (≤ 0 iff admissible), per frame."""
     w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X.shape)
     need = 0.5 * (w[..., 1:] + w[..., :-1])
-    return jnp.max(need / jnp.diff(X, axis=-1), axis=-1, initial=-jnp.inf) - 1.0
+    d = jnp.diff(X, axis=-1)
+    # d ≤ 0 is a violation (inf) unless both are 0: merged sticky particles (ρ* = ∞, need = 0)
+    ratio = jnp.where(d > 0, need / jnp.where(d > 0, d, 1.0),
+                      jnp.where((need > 0) | (d < 0), jnp.inf, 0.0))
+    return jnp.max(ratio, axis=-1, initial=-jnp.inf) - 1.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from functools import partial
 
 import jax
@@ -229,7 +230,7 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
 
 
 def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quadrature="exact",
-             outputs=OUTPUTS, validate="eager"):
+             outputs=OUTPUTS, checkpoint=None, progress=False, validate="eager"):
     """Simulate the granular flow with memory effects.
 
     One step from t_n to t_{n+1} = t_n + h: free flight with f frozen at X_n, then the
@@ -270,6 +271,11 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
       quadrature: "exact", "left" or "midpoint".
       outputs: the fields to compute; others come back None (a run for X only skips the U and
         Γ work).
+      checkpoint: memory of reverse-mode gradients. None: store every step (fastest, memory
+        O(K·n) for K steps). True: nested scans with ``jax.checkpoint`` over chunks of
+        ~sqrt(K) steps (memory O(sqrt(K)·n), one extra forward pass). An int: that chunk size.
+        Forward results are identical either way.
+      progress: print the step count to stderr about 20 times during the run (off by default).
       validate: value checks on the scene and the force (finite, m > 0, ρ* > 0, X0 sorted and
         admissible, no NaN in force leaves). ``"eager"`` (default): on concrete inputs, with a
         ValueError naming the field and the value; traced inputs (inside ``jit``/``vmap``/
@@ -292,48 +298,118 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
                                                 quadrature, outputs, validate)
     save, t0, h, slot = time_grid(t_final, dt, save_at)
     dtype = scene.dtype
-    plan = (jnp.asarray(save, dtype), jnp.asarray(t0, dtype), jnp.asarray(h, dtype),
-            jnp.asarray(slot, jnp.int32))
-    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs)
+    # Step sizes as differences of the grid rounded to the working dtype, so that t0 + h is
+    # exactly the next step's t0 (Sterbenz). Casting h separately broke that in float32, and
+    # the switching force's kinks at a grid-aligned t* were then counted twice (or not at all):
+    # ∂X/∂t* came out 0.5× or 1.5× the true value.
+    t0_d = jnp.asarray(t0, dtype)
+    h_d = jnp.asarray(np.append(t0[1:], save[-1]), dtype) - t0_d if len(t0) else t0_d
+    plan = (jnp.asarray(save, dtype), t0_d, h_d, jnp.asarray(slot, jnp.int32))
+    K = len(t0)
+    if checkpoint is None or checkpoint is False:
+        chunk, remat = 1, False
+    elif checkpoint is True:
+        chunk, remat = max(1, math.isqrt(max(K, 1))), True
+    elif isinstance(checkpoint, (int, np.integer)) and checkpoint >= 1:
+        chunk, remat = int(checkpoint), True
+    else:
+        raise ValueError(f"checkpoint must be None, True or a positive int, got {checkpoint!r}")
+    if progress and not remat:
+        chunk = max(1, K // 20)
+    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs,
+                     chunk=min(chunk, max(K, 1)), remat=remat, progress=bool(progress))
 
 
-@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs"))
-def _simulate(scene, force, plan, *, memory, quadrature, outputs):
+@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs", "chunk", "remat",
+                                   "progress"))
+def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat=False,
+              progress=False):
     save, t0s, hs, slots = plan
     m, X0, U0, rho_max = scene.m, scene.X0, scene.U0, scene.rho_max
-    T, n = save.shape[0], X0.shape[0]
+    T, K = save.shape[0], t0s.shape[0]
     Xt = compressed_map(m, rho_max)
     S0 = X0 - Xt
+    # lagrangian memory with a force blind to positions: the free path needs no projection,
+    # so accumulate it and project only the saved frames
+    direct = memory == "lagrangian" and not force.position_dependent
+    keep_U = any(k in outputs for k in ("U", "U_free", "Gamma"))
+    keep_pools = any(k in outputs for k in ("U", "Gamma")) and not direct
 
-    def step(carry, xs):
-        S, S_free, U_free, buf_S, buf_U, buf_start = carry
-        t0, h, slot = xs
-        X = S + Xt
-        dU, dZ = force.step(t0, h, X, U_free, quadrature)
+    def step(state, xs):
+        S, S_free, U_free = state
+        t0, h = xs
+        dU, dZ = force.step(t0, h, S + Xt, U_free, quadrature)
         if memory == "adhesion":
             Z = S + h * U_free + dZ
         else:
             S_free = S_free + h * U_free + dZ
             Z = S_free
-        S, ids = isotonic_with_pools(Z, m)
+        starts = None
+        if direct:
+            S = S_free
+        else:
+            S, ids = isotonic_with_pools(Z, m)
+            starts = obs.starts_from_ids(ids) if keep_pools else None
         U_free = U_free + dU
-        buf_S = lax.dynamic_update_index_in_dim(buf_S, S, slot, 0)
-        buf_U = lax.dynamic_update_index_in_dim(buf_U, U_free, slot, 0)
-        buf_start = lax.dynamic_update_index_in_dim(buf_start, obs.starts_from_ids(ids), slot, 0)
-        return (S, S_free, U_free, buf_S, buf_U, buf_start), None
+        return (S, S_free, U_free), (S, U_free if keep_U else None, starts)
 
-    # one spare row (index T) absorbs the steps that end on no save time
-    buf_S = jnp.zeros((T + 1, n), S0.dtype).at[0].set(S0)
-    buf_U = jnp.zeros((T + 1, n), S0.dtype).at[0].set(U0)
-    buf_start = jnp.zeros((T + 1, n), bool).at[0].set(obs.contact_starts(S0, m, rho_max))
-    carry = (S0, S0, U0, buf_S, buf_U, buf_start)
-    carry, _ = lax.scan(step, carry, (t0s, hs, slots))
-    S_t, U_free_t, starts_t = carry[3][:T], carry[4][:T], carry[5][:T]
+    def run_chunk(state, xs):
+        return lax.scan(step, state, xs)
 
-    X_t = S_t + Xt[None, :]
-    need_U = "U" in outputs or "Gamma" in outputs
+    if remat:
+        run_chunk = jax.checkpoint(run_chunk)
+
+    # every step saved (T = K + 1): frames come straight out of the scan; otherwise they are
+    # written into [T, n] buffers, the rows of steps that end on no save time (slot T) dropped
+    every_step = T == K + 1
+
+    def outer(carry, xs):
+        state, frames = carry
+        index, t0c, hc, slotc = xs
+        state, new = run_chunk(state, (t0c, hc))
+        if not every_step:
+            frames = jax.tree_util.tree_map(lambda f, v: f.at[slotc].set(v, mode="drop"),
+                                            frames, new)
+        if progress:
+            jax.debug.callback(_report_progress, index, t0c[-1] + hc[-1], K, chunk)
+        return (state, frames), (new if every_step else None)
+
+    starts0 = obs.contact_starts(S0, m, rho_max)
+    first = (S0, U0 if keep_U else None, starts0 if keep_pools else None)
+    if every_step:
+        frames = None
+    else:
+        frames = jax.tree_util.tree_map(
+            lambda f: jnp.zeros((T,) + f.shape, f.dtype).at[0].set(f), first)
+    carry = ((S0, S0, U0), frames)
+    pieces = [jax.tree_util.tree_map(lambda f: f[None], first)]
+    full = (K // chunk) * chunk
+    if full:
+        xs = tuple(a[:full].reshape(K // chunk, chunk) for a in (t0s, hs, slots))
+        carry, ys = lax.scan(outer, carry, (jnp.arange(K // chunk),) + xs)
+        pieces.append(jax.tree_util.tree_map(lambda y: y.reshape((full,) + y.shape[2:]), ys))
+    if full < K:
+        carry, ys = outer(carry, (jnp.asarray(K // chunk), t0s[full:], hs[full:], slots[full:]))
+        pieces.append(ys)
+    if every_step:
+        carry = (carry[0], jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *pieces))
+    S_t, U_free_t, starts_t = carry[1]
+    if direct:
+        S_t, ids = jax.vmap(lambda z: isotonic_with_pools(z, m))(S_t)
+        S_t = S_t.at[0].set(S0)
+        starts_t = obs.starts_from_ids(ids).at[0].set(starts0)
+    return _trajectory(save, S_t + Xt[None], U_free_t, starts_t, m, memory, outputs)
+
+
+def _report_progress(index, t, K, chunk):
+    done = min((int(index) + 1) * chunk, K)
+    print(f"jgranular.simulate: step {done}/{K}, t = {float(t):.6g}", file=sys.stderr, flush=True)
+
+
+def _trajectory(save, X_t, U_free_t, starts_t, m, memory, outputs):
+    """Velocities and adhesion potential of the saved frames, from U_free and the pools."""
     U_t = G_t = None
-    if need_U:
+    if "U" in outputs or "Gamma" in outputs:
         # t = 0: right-limit velocity = tangent-cone projection in both memory models
         U_first = obs.pool_velocity(U_free_t[0], m, starts_t[0], "adhesion")
         U_rest = lax.map(lambda a: obs.pool_velocity(a[0], m, a[1], memory),
@@ -349,4 +425,3 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs):
         U_free=U_free_t if "U_free" in outputs else None,
         Gamma=G_t,
     )
-
