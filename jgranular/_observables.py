@@ -6,9 +6,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from ._projection import block_mean, isotonic_with_pools
+from ._sums import segmented_cumsum
 
 __all__ = ["EulerianFields", "eulerian", "momentum"]
 
@@ -36,19 +36,7 @@ def contact_starts(S, m, rho_max=None):
     return jnp.concatenate([jnp.ones((1,), bool), gap > 64 * eps * scale])
 
 
-def _segmented_cumsum(x, starts):
-    """Cumulative sum of a [n] vector that restarts at every True in ``starts``.
-
-    A sequential scan over the elements: exact restarts, and under ``vmap`` (over frames or
-    ensembles) each iteration is one vector operation across the batch.
-    """
-
-    def body(acc, xs):
-        xi, si = xs
-        acc = jnp.where(si, xi, acc + xi)
-        return acc, acc
-
-    return lax.scan(body, jnp.zeros((), x.dtype), (x, starts))[1]
+_segmented_cumsum = segmented_cumsum  # (it lives in _sums, shared with the projection)
 
 
 def pool_velocity(U_free, m, starts, memory):
