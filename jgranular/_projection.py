@@ -21,6 +21,7 @@ import numpy as np
 from jax import lax
 
 from . import _pav
+from ._sums import segmented_cumsum
 
 __all__ = ["isotonic_regression", "project", "compressed_map"]
 
@@ -44,43 +45,35 @@ def block_mean(y, w, ids):
 
 
 def _pav_accurate(y, w, start):
-    """``_pav.pav``; below float64, with each pool's mean re-summed in two levels.
+    """``_pav.pav``; below float64, each pool's mean corrected by an accurate sum.
 
-    The kernel keeps one running sum of w·y and of w per pool, so in float32 a pool of k
-    elements gets a mean wrong by up to ~k·eps relative (measured: 1e-3 at k = 1e5, where a
-    congested block of 1e5 particles then sits 1e-4 off, ten times its half-spacing, and the
-    particles beside the force's switch point feel the wrong sign: X off by 0.5 at t = 3).
-    Below float64 the mean is corrected by the weighted mean of the residuals y − S (as
-    small as the spread of the data in the pool, not as large as the data), summed first per
-    piece of a pool inside a chunk of ~sqrt(n) elements, then over the pieces, so no running
-    sum is longer than ~sqrt(n) terms (error ≲ 2·sqrt(n)·eps·spread + eps·|mean|). Where
-    the re-summed means of two neighbouring pools come out of order (the kernel's rounding
-    split a near-tie), a second PAV pass over the pools merges them, so the result stays
-    exactly non-decreasing. A merge the kernel's rounding made wrongly (true means apart by
-    less than its error) is not undone. float64 is returned exactly as the kernel computed it.
-    Cost in float32: about one more kernel run at n = 1e5, +10–30 µs at n = 1e3.
+    The kernel accumulates each pool's mean in one running update, so in float32 a pool of
+    k elements can be off by up to ~k·eps (measured 1e-3 at k = 1e5 with a running sum of
+    w·y: a congested block of 1e5 particles then sat 1e-4 off, ten times its half-spacing,
+    the particles beside the force's switch point felt the wrong sign, and X was off by 0.5
+    at t = 3). Below float64 the mean is corrected by the weighted mean of the residuals
+    y − S (as small as the spread of the data in the pool, not as large as the data), summed
+    with Kahan-compensated two-level scans (``_sums.segmented_cumsum``: error a few eps).
+    Where the corrected means of two neighbouring pools come out of order (the kernel's
+    rounding split a near-tie), a second PAV pass over the pools merges them, so the result
+    stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
+    apart by less than its error) is not undone. float64 is returned exactly as the kernel
+    computed it.
     """
     S, ids = _pav.pav(y, w, start)
     n = y.shape[-1]
     if jnp.finfo(S.dtype).bits >= 64 or n < 64:
         return S, ids
-    chunk = 1 << ((n.bit_length() + 1) // 2)  # a power of two near sqrt(n)
-    piece = ids + jnp.arange(n, dtype=ids.dtype) // chunk  # pool ∩ chunk: sorted, some empty
-    lead = jnp.concatenate([jnp.ones((1,), bool), piece[1:] != piece[:-1]])
-    k = n + n // chunk + 1
+    first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
+    last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
 
-    def pool_sum(x):  # each piece's sum enters its pool once, at the piece's first element
-        x = jax.ops.segment_sum(x, piece, num_segments=k, indices_are_sorted=True)
-        x = jnp.where(lead, x[piece], jnp.zeros_like(x[piece]))  # adding 0 is exact
-        return jax.ops.segment_sum(x, ids, num_segments=n, indices_are_sorted=True)
-
-    # corrected two-pass mean: sum the residuals about the kernel's mean, which are as small
-    # as the spread of the data inside a pool rather than as large as the data
-    sw = pool_sum(w)
-    mean = S + (pool_sum(w * (y - S)) / jnp.where(sw > 0, sw, jnp.ones_like(sw)))[ids]  # [n]
+    # per pool [n]: Σw and Σw·(y − S), each pool's total taken at its last element
+    totals = jax.vmap(segmented_cumsum, in_axes=(0, None))(jnp.stack([w, w * (y - S)]), first)
+    totals = jnp.where(last, totals, jnp.zeros_like(totals))
+    sw, swr = (_segment_sum(t, ids) for t in totals)
+    mean = S + (swr / jnp.where(sw > 0, sw, jnp.ones_like(sw)))[ids]  # [n]
     seg = start.at[0].set(True)
-    new_pool = jnp.concatenate([jnp.zeros((1,), bool), ids[1:] != ids[:-1]])
-    inverted = jnp.any(new_pool[1:] & ~seg[1:] & (mean[1:] < mean[:-1]))
+    inverted = jnp.any(first[1:] & ~seg[1:] & (mean[1:] < mean[:-1]))
 
     def remerge(_):
         live = jnp.arange(n) <= ids[-1]

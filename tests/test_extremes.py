@@ -401,6 +401,20 @@ def test_unequal_blocks_drift_across_the_switch_point():
     np.testing.assert_allclose(np.asarray(p), np.asarray(p_free), atol=1e-14)
 
 
+def test_float32_follows_float64_across_the_switch_point():
+    # benchmarks/results/speed_accuracy.md: unequal blocks, N = 1620, dt = 2^-11, float32
+    # had err_X = 0.54 (a particle next to x = 0 left with the wrong block) from the kernel's
+    # running pool sums. With the corrected pool means float32 stays on the float64 path.
+    runs = {}
+    for dtype in (jnp.float64, jnp.float32):
+        s = jg.two_blocks(1620, lengths=(0.55, 0.45), dtype=dtype)
+        traj = jg.simulate(s, jg.SwitchingForce(ALPHA, T_STAR), 3.0, 2.0**-11,
+                           save_at=(1.0, 2.0, 3.0), outputs=("X",))
+        assert traj.X.dtype == dtype
+        runs[dtype] = np.asarray(traj.X, np.float64)
+    assert np.max(np.abs(runs[jnp.float32] - runs[jnp.float64])) <= 1e-5  # measured 1.4e-6
+
+
 # --------------------------------------------------------------------------------------
 # congested starts, and an initial velocity that is not admissible
 # --------------------------------------------------------------------------------------
