@@ -372,3 +372,46 @@ def test_save_refuses_what_load_would_refuse(tmp_path, run64):
     with pytest.raises(ValueError, match="meta keys must be identifiers"):
         save_trajectory_npz(tmp_path / "bad.npz", traj, s, meta={"a b": 1})
     assert _listing(tmp_path) == []
+
+
+# ---------------------------------------------------------------- the CLI's own files
+
+
+def test_file_from_jgranular_simulate_loads(tmp_path, capsys):
+    # `jgranular simulate --out` (jgranular._reproduce) writes its own npz; it must satisfy
+    # the loader's checks
+    pytest.importorskip("jgranular._reproduce")
+    out = tmp_path / "run.npz"
+    code, _, err = _main(capsys, ["simulate", "--n", "20", "--dt", "0.25", "--t-final", "1.0",
+                                  "--save-at", "0.5,1", "--x64", "--out", str(out)])
+    assert code == 0, err
+    traj, scene, meta = load_trajectory_npz(out)
+    assert traj.X.shape == (3, 20) and scene.n == 20 and meta == {}
+    np.testing.assert_array_equal(np.asarray(scene.U0), traj.U_free[0])  # U0 = U_free[0]
+
+
+def test_file_from_save_trajectory_is_read_by_fit(tmp_path, run64):
+    inverse = pytest.importorskip("jgranular.inverse")
+    reader = getattr(inverse, "_load_observed", None)
+    if reader is None:
+        pytest.skip("jgranular.inverse reads files differently")
+    s, traj = run64
+    p = tmp_path / "obs.npz"
+    save_trajectory_npz(p, traj, s, meta={"alpha": 0.5})
+    arrays = reader(str(p))
+    np.testing.assert_array_equal(arrays["X"], np.asarray(traj.X))
+    np.testing.assert_array_equal(arrays["m"], np.asarray(s.m))
+
+
+def test_bad_simulate_values_exit_2(capsys, tmp_path):
+    pytest.importorskip("jgranular._reproduce")
+    for argv, words in [(["--dt", "-1"], ["dt must be finite and > 0"]),
+                        (["--dt", "nan"], ["dt"]),
+                        (["--n", "1"], ["n must be at least 2"]),
+                        (["--alpha", "inf"], ["alpha must be finite"]),
+                        (["--save-at", "5", "--t-final", "1"], ["save_at must lie in"])]:
+        out = tmp_path / "x.npz"
+        code, _, err = _main(capsys, ["simulate", *argv, "--out", str(out)])
+        assert code == 2, (argv, err)
+        _assert_one_line(err, *words)
+        assert not out.exists()
