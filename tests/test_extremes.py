@@ -212,8 +212,9 @@ SA = (0.3, 0.63, 0.65, 1.0, 1.5, 2.0, 2.5, 3.0)
 class Case:
     """One row of the matrix. ``tol``: relative tolerances (X, U, Γ) on the scales above;
     by default (128 + K + n)·eps for X (K steps: S gathers one rounding per step; a pool's
-    mean is a running sum of up to n terms in the float64 kernel), 64·eps for U, (64 + n)·eps
-    for Γ (a sum of up to n terms, in the simulation and in the reference).
+    mean is a running update over up to n terms in the float64 kernel), (64 + n)·eps for U
+    (a pool average, the same running update), (64 + n)·eps for Γ (a sum of up to n terms, in
+    the simulation and in the reference).
 
     ``bound``: optional absolute bound on the X error that the case states instead (for the
     cases where the scheme is exact except for a known, computed amount).
@@ -231,7 +232,7 @@ class Case:
                                            np.asarray(save_at, float))[2])
         eps = float(np.finfo(dtype).eps)
         self.steps = steps
-        self.tol = tol if tol is not None else ((128 + steps + n) * eps, 64 * eps,
+        self.tol = tol if tol is not None else ((128 + steps + n) * eps, (64 + n) * eps,
                                                 (64 + n) * eps)
 
     def scene(self):
@@ -285,13 +286,13 @@ CASES = [
          note="Γ: sums over a pool of 1e5"),
     Case("N=1e5 float32", n=100_000, dt=0.25, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
          dtype=jnp.float32, tol=(16 * EPS32, 8 * EPS32, 8 * EPS32),
-         note="float32; needs the re-summed pool means (X was off by 0.5 without)"),
+         note="float32; needs the corrected pool means (X was off by 0.5 without)"),
     Case("N=1e6", n=1_000_000, dt=0.5, save_at=(1.0, 2.0, 3.0), slow=True, note="few steps"),
     Case("1e5 steps", n=20, dt=3e-5, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0), slow=True,
          note="100002 steps, float64"),
     Case("1e5 steps float32", n=20, dt=3e-5, save_at=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
-         dtype=jnp.float32, slow=True, tol=(1e-3, 1e-3, 1e-3),
-         note="U_free += dU rounds once a step: error grows with K (≈ K·eps/50)"),
+         dtype=jnp.float32, slow=True, tol=(1e-4, 1e-5, 1e-5),
+         note="S takes one rounding a step: X error grows with K (≈ K·eps/2000)"),
 ]
 
 
