@@ -415,3 +415,13 @@ def test_bad_simulate_values_exit_2(capsys, tmp_path):
         assert code == 2, (argv, err)
         _assert_one_line(err, *words)
         assert not out.exists()
+
+
+def test_fit_with_an_unknown_method_exits_2(capsys, tmp_path, run64):
+    pytest.importorskip("jgranular.inverse")
+    s, traj = run64
+    p = tmp_path / "obs.npz"
+    save_trajectory_npz(p, traj, s)
+    code, _, err = _main(capsys, ["fit", str(p), "--method", "no-such-method"])
+    assert code == 2
+    _assert_one_line(err, "method", "no-such-method")
