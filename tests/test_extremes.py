@@ -402,6 +402,7 @@ def test_unequal_blocks_drift_across_the_switch_point():
     np.testing.assert_allclose(np.asarray(p), np.asarray(p_free), atol=1e-14)
 
 
+@pytest.mark.slow
 def test_float32_follows_float64_across_the_switch_point():
     # benchmarks/results/speed_accuracy.md: unequal blocks, N = 1620, dt = 2^-11, float32
     # had err_X = 0.54 (a particle next to x = 0 left with the wrong block) from the kernel's
