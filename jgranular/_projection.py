@@ -21,6 +21,7 @@ import numpy as np
 from jax import lax
 
 from . import _pav
+from ._sums import segmented_cumsum
 
 __all__ = ["isotonic_regression", "project", "compressed_map"]
 
@@ -43,16 +44,57 @@ def block_mean(y, w, ids):
     return ref + (_segment_sum(w * (y - ref), ids) / W)[ids]
 
 
+def _pav_accurate(y, w, start):
+    """``_pav.pav``; below float64, each pool's mean corrected by an accurate sum.
+
+    The kernel accumulates each pool's mean in one running update, so in float32 a pool of
+    k elements can be off by up to ~k·eps (measured 1e-3 at k = 1e5 with a running sum of
+    w·y: a congested block of 1e5 particles then sat 1e-4 off, ten times its half-spacing,
+    the particles beside the force's switch point felt the wrong sign, and X was off by 0.5
+    at t = 3). Below float64 the mean is corrected by the weighted mean of the residuals
+    y − S (as small as the spread of the data in the pool, not as large as the data), summed
+    with Kahan-compensated two-level scans (``_sums.segmented_cumsum``: error a few eps).
+    Where the corrected means of two neighbouring pools come out of order (the kernel's
+    rounding split a near-tie), a second PAV pass over the pools merges them, so the result
+    stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
+    apart by less than its error) is not undone. float64 is returned exactly as the kernel
+    computed it.
+    """
+    S, ids = _pav.pav(y, w, start)
+    n = y.shape[-1]
+    if jnp.finfo(S.dtype).bits >= 64 or n < 64:
+        return S, ids
+    first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
+    last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
+
+    # per pool [n]: Σw and Σw·(y − S), each pool's total taken at its last element
+    totals = jax.vmap(segmented_cumsum, in_axes=(0, None))(jnp.stack([w, w * (y - S)]), first)
+    totals = jnp.where(last, totals, jnp.zeros_like(totals))
+    sw, swr = (_segment_sum(t, ids) for t in totals)
+    mean = S + (swr / jnp.where(sw > 0, sw, jnp.ones_like(sw)))[ids]  # [n]
+    seg = start.at[0].set(True)
+    inverted = jnp.any(first[1:] & ~seg[1:] & (mean[1:] < mean[:-1]))
+
+    def remerge(_):
+        live = jnp.arange(n) <= ids[-1]
+        per_pool = jnp.zeros((n,), S.dtype).at[ids].set(mean)
+        pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
+        m2, ids2 = _pav.pav(per_pool, jnp.where(live, sw, jnp.zeros_like(sw)), pool_start)
+        return m2[ids], ids2[ids]
+
+    return lax.cond(inverted, remerge, lambda _: (mean, ids), None)
+
+
 @jax.custom_jvp
 def _isotonic_with_pools(y, w, start):
-    return _pav.pav(y, w, start)
+    return _pav_accurate(y, w, start)
 
 
 @_isotonic_with_pools.defjvp
 def _isotonic_jvp(primals, tangents):
     y, w, start = primals
     dy, dw, _ = tangents
-    S, ids = _pav.pav(y, w, start)
+    S, ids = _pav_accurate(y, w, start)
     W = _segment_sum(w, ids)
     W = jnp.where(W > 0, W, jnp.ones_like(W))
     dS = (_segment_sum(w * dy + dw * (y - S), ids) / W)[ids]
