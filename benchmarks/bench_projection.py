@@ -1,0 +1,181 @@
+"""The projection: jgranular's PAV (forward, VJP, vmap) against every alternative, same run.
+
+Forward at N in {1e3, 1e4, 1e5}: jgranular (jit), scipy.optimize.isotonic_regression (C++),
+sklearn, jaxopt's isotonic_l2_pav (unweighted; its grad builds a dense N×N Jacobian, so it is
+capped), a plain numpy stack PAV, and a naive single lax.while_loop PAV. jgranular's VJP
+(grad of a scalar loss) against its forward. Vmapped at B in {64, 1024}, N = 1000: jgranular
+under vmap vs a Python loop over scipy vs vmap of the naive while loop (timed on 8 rows and
+extrapolated: batching its data-dependent loop masks the whole batch every iteration).
+All ratios are to scipy, measured in this run. float64 (this script enables x64).
+
+    python benchmarks/bench_projection.py [--quick]    # or: jgranular bench projection
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # a benchmark script is user code: float64 on purpose
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax import lax  # noqa: E402
+from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
+
+import jgranular as jg  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def timeit(fn, *args, repeat=7, min_time=0.05):
+    """Median seconds per call (each sample loops until min_time has passed)."""
+    out = fn(*args)
+    jax.block_until_ready(out)
+    samples = []
+    for _ in range(repeat):
+        k, start = 0, time.perf_counter()
+        while True:
+            jax.block_until_ready(fn(*args))
+            k += 1
+            if time.perf_counter() - start >= min_time:
+                break
+        samples.append((time.perf_counter() - start) / k)
+    return statistics.median(samples)
+
+
+def numpy_pav(y, w):
+    """A plain stack PAV in numpy/Python (reference implementation)."""
+    means, weights, counts = [], [], []
+    for yi, wi in zip(y, w):
+        m, ww, c = yi, wi, 1
+        while means and means[-1] >= m:
+            pm, pw, pc = means.pop(), weights.pop(), counts.pop()
+            ww_new = ww + pw
+            m = pm + (m - pm) * (ww / ww_new)
+            ww, c = ww_new, c + pc
+        means.append(m)
+        weights.append(ww)
+        counts.append(c)
+    return np.repeat(means, counts)
+
+
+def naive_while_pav(y, w):
+    """A straightforward lax.while_loop PAV (sums, a stack, one element per iteration)."""
+    n = y.shape[0]
+
+    def cond(c):
+        return c[0] < n
+
+    def body(c):
+        i, top, swy, sw, cnt = c
+        a, b, k = w[i] * y[i], w[i], 1
+
+        def viol(s):
+            a, b, k, top, swy, sw, cnt = s
+            return (top > 0) & (swy[top - 1] * b >= a * sw[top - 1])
+
+        def merge(s):
+            a, b, k, top, swy, sw, cnt = s
+            return a + swy[top - 1], b + sw[top - 1], k + cnt[top - 1], top - 1, swy, sw, cnt
+
+        a, b, k, top, swy, sw, cnt = lax.while_loop(viol, merge, (a, b, k, top, swy, sw, cnt))
+        return i + 1, top + 1, swy.at[top].set(a), sw.at[top].set(b), cnt.at[top].set(k)
+
+    z = jnp.zeros_like(y)
+    _, top, swy, sw, cnt = lax.while_loop(
+        cond, body, (0, 0, z, z, jnp.zeros(n, jnp.int32)))
+    ids = jnp.repeat(jnp.arange(n), cnt, total_repeat_length=n)
+    return (swy / jnp.where(sw > 0, sw, 1))[ids]
+
+
+def data(n, rng):
+    y = np.cumsum(rng.normal(size=n)) * 0.05 + rng.normal(size=n)
+    return y, rng.uniform(0.5, 2.0, n)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    sizes = [1000, 10000] if args.quick else [1000, 10000, 100000]
+    batches = [64] if args.quick else [64, 1024]
+    rng = np.random.default_rng(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # jaxopt: "no longer maintained"
+        from jaxopt.isotonic import isotonic_l2_pav
+    from sklearn.isotonic import isotonic_regression as sk_iso
+
+    jg_fwd = jax.jit(jg.isotonic_regression)
+    jg_vjp = jax.jit(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
+    naive = jax.jit(naive_while_pav)
+    jx_fwd = jax.jit(isotonic_l2_pav)
+    jx_grad = jax.jit(jax.grad(lambda y: jnp.vdot(isotonic_l2_pav(y), y)))
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"jax {jax.__version__}, float64")
+    rows = []
+    print("\nforward (and VJP), µs per call; ratio = time / scipy")
+    print(f"{'N':>7s} {'method':32s} {'µs':>10s} {'ns/elem':>8s} {'ratio':>7s}")
+    for n in sizes:
+        y, w = data(n, rng)
+        yj, wj = jnp.asarray(y), jnp.asarray(w)
+        ref = scipy_iso(y, weights=w).x
+        assert np.allclose(np.asarray(jg_fwd(yj, wj)), ref, atol=1e-10)
+        t_sc = timeit(lambda: scipy_iso(y, weights=w).x)
+        cands = [("scipy isotonic_regression (C++)", t_sc),
+                 ("jgranular forward (jit)", timeit(jg_fwd, yj, wj)),
+                 ("jgranular VJP (grad, jit)", timeit(jg_vjp, yj, wj)),
+                 ("sklearn isotonic_regression", timeit(lambda: sk_iso(y, sample_weight=w))),
+                 ("naive lax.while_loop PAV (jit)", timeit(naive, yj, wj))]
+        # jaxopt's PAV runs in Python without numba (its numba path fails on current JAX):
+        # seconds per call from N = 1e4, so it is timed once and capped
+        if n <= 10000:
+            cands.append(("jaxopt isotonic_l2_pav (unweighted)",
+                          timeit(jx_fwd, yj, repeat=1, min_time=0)))
+        if n <= 1000:
+            cands.append(("jaxopt grad (dense N×N)", timeit(jx_grad, yj, repeat=1, min_time=0)))
+        if n <= 10000:
+            cands.append(("numpy stack PAV (Python loop)", timeit(lambda: numpy_pav(y, w),
+                                                                   repeat=3)))
+        for name, t in cands:
+            rows.append({"kind": "forward", "n": n, "method": name, "seconds": t,
+                         "ratio_to_scipy": t / t_sc})
+            print(f"{n:7d} {name:32s} {t * 1e6:10.1f} {t / n * 1e9:8.1f} {t / t_sc:7.2f}")
+        fwd = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular forward"))
+        vjp = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular VJP"))
+        print(f"{'':7s} VJP / forward = {vjp['seconds'] / fwd['seconds']:.2f}")
+
+    print("\nvmapped, N = 1000, ms per batch; ratio = time / loop over scipy")
+    n = 1000
+    jg_vmap = jax.jit(jax.vmap(jg.isotonic_regression))
+    naive_vmap = jax.jit(jax.vmap(naive_while_pav))
+    for B in batches:
+        Y = np.stack([data(n, rng)[0] for _ in range(B)])
+        W = rng.uniform(0.5, 2.0, (B, n))
+        t_loop = timeit(lambda: [scipy_iso(Y[i], weights=W[i]).x for i in range(B)], repeat=5)
+        t_jg = timeit(jg_vmap, jnp.asarray(Y), jnp.asarray(W), repeat=5)
+        k = 8
+        t_naive = timeit(naive_vmap, jnp.asarray(Y[:k]), jnp.asarray(W[:k]), repeat=3) * B / k
+        for name, t in (("loop over scipy", t_loop), ("jgranular vmap", t_jg),
+                        (f"naive vmap(while_loop) (extrapolated from {k} rows)", t_naive)):
+            rows.append({"kind": "vmap", "B": B, "n": n, "method": name, "seconds": t,
+                         "ratio_to_scipy_loop": t / t_loop})
+            print(f"B={B:5d} {name:50s} {t * 1e3:9.2f} ms {t / t_loop:7.2f}")
+        print(f"        naive vmap / jgranular vmap = {t_naive / t_jg:.0f}×")
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / ("projection_quick.json" if args.quick else "projection.json")
+    path.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
+                                "cores": os.cpu_count(), "jax": jax.__version__, "rows": rows},
+                               indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
