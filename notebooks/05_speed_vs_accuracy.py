@@ -93,10 +93,16 @@ REQUIRED = ("n", "dt", "quadrature", "dtype", "memory", "wall_s", "error")
 
 def load_records(path):
     raw = json.loads(Path(path).read_text())
-    records = raw if isinstance(raw, list) else raw.get("records", raw.get("results"))
+    records = raw if isinstance(raw, list) else raw.get("records", raw.get("rows"))
     if not isinstance(records, list) or not records:
         raise ValueError(f"{path}: expected a list of records (or {{'records': [...]}})")
     for k, r in enumerate(records):
+        # benchmarks/bench_speed_accuracy.py writes {"rows": [...]} with "err_X" and names the
+        # equal two-block scene "equal_blocks"
+        if "error" not in r and "err_X" in r:
+            r["error"] = r["err_X"]
+        if r.get("scene") == "equal_blocks":
+            r["scene"] = "two_blocks"
         missing = [key for key in REQUIRED if key not in r]
         if missing:
             raise ValueError(f"{path}: record {k} lacks {missing}: {r}")
