@@ -1,0 +1,76 @@
+"""simulate() options that must not change results: checkpoint=, progress=, outputs=, and the
+direct evaluation of the lagrangian model for position-blind forces."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jgranular as jg
+
+SCENE = jg.two_blocks(40)
+FORCE = jg.SwitchingForce(0.5, 1.0)
+SAVE = [1.0, 2.5, 3.0]
+
+
+def _loss(force, **kw):
+    traj = jg.simulate(SCENE, force, 3.0, 0.01, save_at=SAVE, outputs=("X",), **kw)
+    return jnp.sum(traj.X**2)
+
+
+@pytest.mark.parametrize("checkpoint", [True, 7])
+def test_checkpoint_same_forward_and_gradient(checkpoint):
+    g0 = jax.grad(_loss)(FORCE)
+    g1 = jax.grad(lambda f: _loss(f, checkpoint=checkpoint))(FORCE)
+    np.testing.assert_allclose(_loss(FORCE, checkpoint=checkpoint), _loss(FORCE), rtol=0)
+    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    # a real sensitivity (not identically zero), so the comparison above means something
+    assert float(g0.t_star) != 0.0
+
+
+def test_checkpoint_rejects_bad_values():
+    with pytest.raises(ValueError, match="checkpoint"):
+        jg.simulate(SCENE, FORCE, 1.0, 0.1, checkpoint=0)
+
+
+def test_progress_prints_and_changes_nothing(capfd):
+    a = jg.simulate(SCENE, FORCE, 3.0, 0.01, save_at=SAVE)
+    b = jg.simulate(SCENE, FORCE, 3.0, 0.01, save_at=SAVE, progress=True)
+    jax.block_until_ready(b.X)
+    jax.effects_barrier()
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("jgranular.simulate: step")]
+    assert 10 <= len(lines) <= 25, err
+    assert lines[-1].startswith("jgranular.simulate: step 300/300")
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_outputs_subset_matches_full_run():
+    full = jg.simulate(SCENE, FORCE, 3.0, 0.05)
+    only_x = jg.simulate(SCENE, FORCE, 3.0, 0.05, outputs=("X",))
+    assert only_x.U is None and only_x.Gamma is None and only_x.U_free is None
+    np.testing.assert_array_equal(only_x.X, full.X)
+
+
+def test_direct_lagrangian_equals_stepping():
+    """A force blind to positions: the lagrangian model projects only the saved frames; the
+    same force declared position-dependent is stepped. Same scheme, same numbers."""
+    rng = np.random.default_rng(3)
+    X0 = np.sort(rng.uniform(0, 1, 30))
+    X0 = X0 + 0.02 * np.arange(30)  # spacing above the compressed spacing m = 0.01
+    scene = jg.Scene(np.full(30, 0.01), X0, rng.normal(size=30))
+
+    def fn(t, x, p):
+        return p * jnp.sin(3 * t) + 0 * x
+
+    blind = jg.FunctionForce(fn, 0.7, position_dependent=False)
+    stepped = jg.FunctionForce(fn, 0.7)
+    a = jg.simulate(scene, blind, 1.0, 0.01, memory="lagrangian")
+    b = jg.simulate(scene, stepped, 1.0, 0.01, memory="lagrangian")
+    for name in ("X", "U", "U_free", "Gamma"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-13,
+                                   err_msg=name)
+    # collisions did happen (else the check above is vacuous): some pool has > 1 particle
+    assert bool(jnp.any(b.Gamma != 0))
