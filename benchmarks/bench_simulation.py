@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import statistics
@@ -56,6 +55,7 @@ import scipy  # noqa: E402
 from scipy.optimize import isotonic_regression  # noqa: E402
 
 import jgranular as jg  # noqa: E402
+from jgranular._simulate import time_grid  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGETS = {"vs_numpy_max": 1.5, "vs_cvxopt_min": 500.0, "grad_over_forward_max": 4.0}
@@ -138,22 +138,11 @@ def spread(s):
 
 
 def step_plan(t_final, dt, save_at):
-    """Each interval between consecutive save times cut into ceil(length/dt) equal steps
-    (the scheme's documented time grid). Returns (save [T], starts [K], sizes [K], slot [K]);
-    slot[j] = frame index the step ends on, or -1."""
-    save = np.concatenate([[0.0], np.asarray(save_at, float)])
-    starts, sizes, slots = [], [], []
-    for i in range(len(save) - 1):
-        a, b = save[i], save[i + 1]
-        c = max(1, int(math.ceil((b - a) / dt * (1 - 1e-12))))
-        edges = a + (b - a) * np.arange(c + 1) / c
-        edges[-1] = b
-        starts.append(edges[:-1])
-        sizes.append(np.diff(edges))
-        slot = np.full(c, -1)
-        slot[-1] = i + 1
-        slots.append(slot)
-    return save, np.concatenate(starts), np.concatenate(sizes), np.concatenate(slots)
+    """jgranular's own time grid (each interval between save times cut into ceil(length/dt)
+    equal steps), so the numpy reference steps exactly the same times. Returns (save [T],
+    starts [K], sizes [K], slot [K]); slot[j] = frame index the step ends on, or -1."""
+    save, starts, sizes, slots = time_grid(t_final, dt, np.asarray(save_at, float))
+    return save, starts, sizes, np.where(slots == len(save), -1, slots)
 
 
 def compressed_map_np(m):
