@@ -1,69 +1,559 @@
-"""Pool-adjacent-violators forward kernel (no autodiff: callers pass stop-gradient data).
+"""Weighted isotonic regression by pool-adjacent-violators (PAV), forward kernel only.
 
-A stack PAV in ``lax.while_loop``. Under ``vmap`` a data-dependent while loop would be batched
-by masking, every iteration touching the whole batch until the slowest row finishes (MODEL.md
-§6: seconds for B = 1024, N = 1000); ``custom_vmap`` instead routes a batch to ``lax.map``,
-one system after the other at the single-system speed.
+Public functions
+----------------
+``pav(y, w, start=None)``
+    Pure-JAX kernel (no host callback), jit-able, usable inside ``lax.scan`` and
+    ``jax.vmap`` (any nesting, any subset of batched arguments).
+``pav_batched(y, w, start=None, method="auto")``
+    The batched kernel that ``jax.vmap(pav)`` routes to, callable directly on
+    ``[B, n]`` arrays (``method`` picks the implementation, see below).
+``pav_scipy(y, w, start=None)``
+    Optional host backend: ``jax.pure_callback`` around
+    ``scipy.optimize.isotonic_regression``. Never used by default.
+
+Nothing here is differentiable on purpose: the kernels contain data-dependent
+``while_loop``s, which reverse-mode autodiff rejects. The caller wraps ``pav`` in
+a ``jax.custom_jvp``/``custom_vjp`` and calls it on ``lax.stop_gradient``-ed
+inputs; ``block_id`` gives what that rule needs (inside a pool B,
+``dS_i/dy_j = w_j / w(B)``, i.e. a ``segment_sum`` over ``block_id``).
+
+How the kernels are made fast on XLA:CPU (see comments at each site)
+--------------------------------------------------------------------
+1. *One LLVM kernel per loop nest.*  XLA:CPU runs a ``while`` op as a sequence of
+   "thunks" (about 0.3-1 us of dispatch per op per iteration) unless its
+   ``SmallWhileLoopHoistingPass`` compiles the whole loop into a single function.
+   That pass only fires when the summed ``bytes_accessed`` of one iteration of
+   the loop *including its nested loops* stays below
+   ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default in jax 0.10)
+   and the body has no scatter.  The serial kernel is written to fit: scalar
+   carries only, ``dynamic_slice``/``dynamic_update_slice`` of one element
+   (``allow_negative_indices=False`` removes the index-wrapping ops), no
+   prefetched copy of the next element, no block counter, one nested loop
+   (merges) instead of two.  Measured by bisecting the threshold: 0.83-0.92 kB
+   in float64 (0.60-0.65 kB in float32); about 10 ns per outer iteration,
+   against ~0.9 us per element when the pass does not fire.
+2. *Branch-free advance.*  Each element costs one outer iteration: the current
+   block is recorded unconditionally (dead writes if it then grows) and
+   "absorb the element" versus "push a new block" is a select.  Merges, which
+   only ever follow an absorb, run in the nested loop; its condition is
+   recomputed from the carry rather than carried.
+3. *No scratch memory.*  The block stack lives inside the two output buffers
+   (layout below), so a call touches only ``y``, ``w`` (read) and the outputs.
+   On the 2-core VM this was measured on, every fresh megabyte costs page
+   faults worth ~0.5 ms, as much as the whole regression at n = 1e5.
+4. *No whole-array copies inside loops.*  A value read from a buffer that a
+   loop later updates in place must feed that loop (data dependence), or XLA
+   copies the buffer every iteration (O(n^2)).  Each such site is commented.
+5. *No cumsum / gather to rebuild the solution.*  A second serial loop walks the
+   blocks from right to left and fills the outputs in place.
+
+Stack layout of the serial kernel (inside ``sol`` and ``bid``)
+--------------------------------------------------------------
+A block ``[f, e]`` that has been pushed keeps: its weighted sum ``S`` in
+``sol[e]``, its first index ``f`` in ``bid[e]``, its total weight ``W`` in
+``sol[f]`` when ``f < e`` (a one-element block has ``W = w[e]``).  Positions of
+blocks still to the right of it are only ever written at indices ``> e``, so a
+block's record stays valid while it is on the stack, and the reverse fill only
+overwrites records it has already consumed.
+
+Batched kernels
+---------------
+``"serial"`` (default on CPU)
+    The rows are concatenated and handled by the serial kernel in one pass, with
+    a barrier at every row start; an ``[B, n]`` problem costs about
+    ``B * n`` serial steps and no per-row dispatch.
+``"lockstep"`` (default on other backends)
+    One loop over "trips" for all rows at once: in each trip every row either
+    merges its top two blocks, absorbs its next element, or pushes a block.
+    The current and the top block of every row are ``[B]`` vectors in the
+    carry; per trip only one scatter (the push) and two gathers (next element,
+    new top) touch ``[B * n]`` arrays; the loop exits early in chunks of trips.
+    Scratch memory: the packed elements (``[B * n, 2]``) and the slot stack
+    (``[B * n, 3]``).  On XLA:CPU the per-trip gathers and scatters (split
+    across threads by XLA's cost model) make this 3-8x slower than
+    ``"serial"``; on a GPU a serial loop is the slow one, hence the
+    platform-dependent default (chosen when lowering, ``lax.platform_dependent``).
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
+__all__ = ["pav", "pav_batched", "pav_scipy"]
 
-def pav(y, w, start=None):
-    """Weighted isotonic regression; returns ``(solution [n], block_id int32 [n])``.
+# dynamic_slice / dynamic_update_slice without JAX's negative-index wrapping
+# (three extra scalar ops per access, which count against the 1 kB budget).
+# XLA clamps out-of-range starts, which the kernels rely on at the edges.
+_NN = dict(allow_negative_indices=False)
+_I32 = jnp.int32
 
-    ``start[i]`` True forbids pooling element i with i − 1. Adjacent blocks merge when
-    mean(left) ≥ mean(right), so the pools are maximal.
+
+def _rd(a, i):
+    """``a[i]`` for a 1-D array and a scalar int32 index (clamped)."""
+    return lax.dynamic_slice(a, (i,), (1,), **_NN)[0]
+
+
+def _wr(a, i, v):
+    """``a.at[i].set(v)`` for a 1-D array, in place inside loops."""
+    return lax.dynamic_update_slice(a, jnp.reshape(v, (1,)).astype(a.dtype), (i,), **_NN)
+
+
+# ---------------------------------------------------------------------------
+# Serial kernel
+# ---------------------------------------------------------------------------
+
+
+def _serial_build(y, w, start, row_len=None):
+    """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
+
+    ``start`` is None or a bool array of the same length (True: the element
+    starts a new segment).  ``row_len`` (static int) adds a barrier at every
+    multiple of it (concatenated rows).  Returns the two buffers in the layout
+    described in the module docstring, with every final block but the last
+    recorded, and the first index and mean of the last block.
     """
-    if start is None:
-        start = jnp.zeros(y.shape, bool)
-    return _pav(y, w, start)
+    n = y.shape[0]
+    dt = y.dtype
+    n_i = _I32(n)
+    barriers = start is not None or row_len is not None
+
+    def merge_loop(floor, carry):
+        # Merge the current block (f, S, W) with the top of the stack
+        # (ft, St, Wt) while mean(top) >= mean(cur); cross-multiplied, W > 0.
+        # The merge decision is recomputed from the carry (no extra state).
+        def cond(c):
+            f, S, W, St, Wt, _, _, _ = c
+            return (f > floor) & (St * W >= S * Wt)
+
+        def body(c):
+            f, S, W, St, Wt, ft, sol, bid = c
+            S = S + St
+            W = W + Wt
+            f = ft
+            # New top: the block ending just before the merged block.  Only
+            # reads here; the writes happen in the outer body, after this loop
+            # has returned the buffers (so no copy is needed).  At f == 0 the
+            # index -1 clamps to 0 and the garbage is never used (f > floor fails).
+            e = f - 1
+            St = _rd(sol, e)
+            ft = _rd(bid, e)
+            Wt = jnp.where(ft < e, _rd(sol, ft), _rd(w, e))
+            return f, S, W, St, Wt, ft, sol, bid
+
+        return lax.while_loop(cond, body, carry)
+
+    def outer_body(c):
+        i, f, floor, S, W, St, Wt, ft, sol, bid = c
+        # Record the current block [f, i-1] unconditionally.  If the block
+        # then absorbs element i these writes are dead (the block's real
+        # record is rewritten when it is eventually pushed, and nothing reads
+        # inside the current block), so absorb and push share one branch-free
+        # path.
+        e = i - 1
+        sol = _wr(sol, f, W)
+        sol = _wr(sol, e, S)  # after the W write: a one-element block keeps S
+        bid = _wr(bid, e, f)
+        yi = _rd(y, i)
+        wi = _rd(w, i)
+        absorb = yi * W <= S  # mean(cur) >= y_i: pool (ties pool too)
+        if barriers:
+            if start is None:
+                si = i % row_len == 0  # row_len is static: a multiply and shift
+            else:
+                si = _rd(start, i)
+                if row_len is not None:
+                    si = si | (i % row_len == 0)
+            absorb = absorb & ~si
+            # merges may not reach below a barrier
+            floor = jnp.where(si, i, floor)
+        wyi = wi * yi
+        # push: the current block becomes the top, element i the current block
+        St = jnp.where(absorb, St, S)
+        Wt = jnp.where(absorb, Wt, W)
+        ft = jnp.where(absorb, ft, f)
+        S = jnp.where(absorb, S + wyi, wyi)
+        W = jnp.where(absorb, W + wi, wi)
+        f = jnp.where(absorb, f, i)
+        # After a push, mean(top) < y_i, so merges only follow absorbs.
+        f, S, W, St, Wt, ft, sol, bid = merge_loop(floor, (f, S, W, St, Wt, ft, sol, bid))
+        return i + 1, f, floor, S, W, St, Wt, ft, sol, bid
+
+    zero = jnp.zeros((), dt)
+    i0 = _I32(0)
+    w0 = w[0]
+    carry = (_I32(1), i0, i0, w0 * y[0], w0, zero, zero, i0,
+             jnp.zeros(n, dt), jnp.zeros(n, _I32))
+    carry = lax.while_loop(lambda c: c[0] < n_i, outer_body, carry)
+    _, f, _, S, W, _, _, _, sol, bid = carry
+    # The last block [f, n-1] is not recorded: it is handed to the fill as is.
+    return sol, bid, f, S / W
+
+
+def _serial_fill(sol, bid, w, f, m):
+    """Walk the recorded blocks right to left; write means and block ids.
+
+    ``f, m``: first index and mean of the last block (not recorded in the
+    buffers).  Block ids are written as 0, -1, -2, ... from the right (the
+    number of blocks is not tracked, to keep the build loop small); callers
+    shift them with ``bid - bid[first element of the row]``.
+    """
+    n = sol.shape[0]
+
+    def block_body(c):
+        e, f, m, j, sol, bid = c
+
+        def fill_body(c):
+            i, sol, bid = c
+            return i - 1, _wr(sol, i, m), _wr(bid, i, j)
+
+        e, sol, bid = lax.while_loop(lambda c: c[0] >= f, fill_body, (e, sol, bid))
+        # e = f - 1 ends the next block.  Its record is read from the buffers
+        # the fill loop returned (positions < f, not written yet): reading the
+        # buffers from before the in-place fill would make XLA copy them.
+        # At e = -1 the clamped read is garbage and the loop ends.
+        S = _rd(sol, e)
+        f = _rd(bid, e)
+        W = jnp.where(f < e, _rd(sol, f), _rd(w, e))
+        return e, f, S / W, j - 1, sol, bid
+
+    carry = (_I32(n - 1), f, m, _I32(0), sol, bid)
+    _, _, _, _, sol, bid = lax.while_loop(lambda c: c[0] >= 0, block_body, carry)
+    return sol, bid
+
+
+def _serial_flat(y, w, start, row_len=None):
+    """Serial PAV of a 1-D sequence (segments split at ``start`` and at
+    multiples of ``row_len``).
+
+    Returns (solution, descending block ids); see ``_serial_fill``.
+    """
+    sol, bid, f, m = _serial_build(y, w, start, row_len)
+    return _serial_fill(sol, bid, w, f, m)
+
+
+def _serial_single(y, w, start):
+    sol, bid = _serial_flat(y, w, start)
+    return sol, bid - bid[0]
+
+
+def _serial_rows(y, w, start):
+    """[B, n] problem as one serial pass over the concatenated rows."""
+    B, n = y.shape
+    flags = None if start is None else jnp.broadcast_to(start, (B, n)).reshape(B * n)
+    sol, bid = _serial_flat(y.reshape(B * n), w.reshape(B * n), flags, row_len=n)
+    sol = sol.reshape(B, n)
+    bid = bid.reshape(B, n)
+    return sol, bid - bid[:, :1]
+
+
+# ---------------------------------------------------------------------------
+# Lockstep batched kernel
+# ---------------------------------------------------------------------------
+
+_LOCKSTEP_CHUNK = 16
+_PIB = "promise_in_bounds"
+
+
+def _lockstep_rows(y, w, start):
+    """[B, n] problem with all rows advanced together, one action per trip."""
+    B, n = y.shape
+    dt = y.dtype
+    if dt == jnp.float32 and n > 2**24:
+        raise ValueError("lockstep PAV stores indices as float32: n must be <= 2**24")
+    # Packed per-element data (one gather per trip): w*y and w, with the
+    # barrier flag carried as the sign of w (weights are > 0).
+    ws = w if start is None else jnp.where(start, -w, w)
+    xdata = jnp.stack([w * y, ws], axis=-1).reshape(B * n, 2)
+    base = jnp.arange(B, dtype=_I32) * n
+    n_i = _I32(n)
+
+    def can_merge(f, floor, S, W, St, Wt):
+        return (f > floor) & (St * W >= S * Wt)
+
+    def trip(c):
+        # Per row: i next element, f first index of the current block, floor
+        # last barrier, k blocks on the stack, (S, W) current block,
+        # (St, Wt, ft) top block, x the next element's packed data.
+        i, f, floor, k, S, W, St, Wt, ft, x, stack = c
+        xwy, xw = x[:, 0], x[:, 1]
+        wx = jnp.abs(xw)
+        barrier = xw < 0
+        merge = can_merge(f, floor, S, W, St, Wt)
+        adv = ~merge & (i < n_i)
+        absorb = adv & ~barrier & (xwy * W <= S * wx)
+        push = adv & ~absorb
+        # Write every row's current block at its slot k: for pushing rows this
+        # is the push; for the others slot k is above the top and gets
+        # overwritten before it is read.  One scatter, no masking.
+        rec = jnp.stack([S, W, f.astype(dt)], axis=-1)
+        stack = stack.at[base + k].set(rec, mode=_PIB)
+        S2 = jnp.where(merge, S + St, jnp.where(push, xwy, jnp.where(absorb, S + xwy, S)))
+        W2 = jnp.where(merge, W + Wt, jnp.where(push, wx, jnp.where(absorb, W + wx, W)))
+        f2 = jnp.where(merge, ft, jnp.where(push, i, f))
+        floor2 = jnp.where(push & barrier, i, floor)
+        k2 = k + push.astype(_I32) - merge.astype(_I32)
+        i2 = i + adv.astype(_I32)
+        # New top for every row, gathered from the updated stack (after a push
+        # it is the block just written, after a merge the one below).
+        top = stack.at[base + jnp.maximum(k2 - 1, 0)].get(mode=_PIB)
+        ft2 = top[:, 2].astype(_I32)
+        # The next trip's scatter must come after this gather or XLA copies
+        # the stack every trip.  Make its index depend on the gather: ft2 >= 0,
+        # so the shift adds 0, but XLA cannot prove it.
+        k2 = k2 + (ft2 >> 31)
+        x2 = xdata.at[base + jnp.minimum(i2, n_i - 1)].get(mode=_PIB)
+        return i2, f2, floor2, k2, S2, W2, top[:, 0], top[:, 1], ft2, x2, stack
+
+    def any_active(c):
+        i, f, floor, _, S, W, St, Wt = c[:8]
+        return jnp.any((i < n_i) | can_merge(f, floor, S, W, St, Wt))
+
+    def chunk(ct):
+        # A rolled inner loop: unrolling lets XLA fuse across trips and
+        # duplicate the gathers into every consumer.
+        c, t = ct
+        return lax.fori_loop(0, _LOCKSTEP_CHUNK, lambda _, c: trip(c), c), t + _LOCKSTEP_CHUNK
+
+    zb = jnp.zeros(B, dt)
+    ib = jnp.zeros(B, _I32)
+    x0 = xdata[base]
+    x1 = xdata.at[base + min(1, n - 1)].get(mode=_PIB)
+    carry = (ib + 1, ib, ib, ib, x0[:, 0], jnp.abs(x0[:, 1]), zb, zb, ib, x1,
+             jnp.zeros((B * n, 3), dt))
+    max_trips = 2 * n  # every row needs at most n - 1 advances and n - 1 merges
+    carry, _ = lax.while_loop(
+        lambda ct: any_active(ct[0]) & (ct[1] < max_trips), chunk, (carry, _I32(0)))
+    _, f, _, k, S, W, _, _, _, _, stack = carry
+    stack = stack.at[base + k].set(jnp.stack([S, W, f.astype(dt)], axis=-1), mode=_PIB)
+    # Rebuild: slot j < K holds block j (its first index in column 2).
+    stack = stack.reshape(B, n, 3)
+    means = stack[:, :, 0] / stack[:, :, 1]
+    slot = jnp.arange(n, dtype=_I32)
+    first = stack[:, :, 2].astype(_I32)
+    first = jnp.where((slot[None, :] >= 1) & (slot[None, :] <= k[:, None]), first, n)
+    flags = jnp.zeros((B, n + 1), _I32).at[jnp.arange(B)[:, None], first].set(1, mode="drop")
+    bid = jnp.cumsum(flags[:, :n], axis=1, dtype=_I32)
+    sol = jnp.take_along_axis(means, bid, axis=1, mode="clip")
+    return sol, bid
+
+
+# ---------------------------------------------------------------------------
+# vmap plumbing
+# ---------------------------------------------------------------------------
+
+_METHODS = {"serial": _serial_rows, "lockstep": _lockstep_rows}
+
+
+def _batched_auto(y, w, start):
+    # Chosen when lowering: the serial kernel on CPU, lockstep elsewhere.
+    return lax.platform_dependent(y, w, start, cpu=_serial_rows, default=_lockstep_rows)
+
+
+def _bcast(x, batched, shape):
+    return x if batched else jnp.broadcast_to(x, shape)
+
+
+@functools.cache
+def _batched_fn(method, barriers):
+    """custom_vmap'd kernel on [B, n] arrays: ``fn(y, w)`` or ``fn(y, w, start)``.
+
+    A vmap over it (nested vmap of ``pav``) folds the new batch axis into the
+    row axis and calls ``fn`` again, so any depth of nesting ends up in one
+    batched kernel call.
+    """
+    impl = _batched_auto if method == "auto" else _METHODS[method]
+
+    def fn(*args):
+        y, w = args[:2]
+        return impl(y, w, args[2] if barriers else None)
+
+    fn = jax.custom_batching.custom_vmap(fn)
+
+    @fn.def_vmap
+    def rule(axis_size, in_batched, *args):
+        # arguments are [A, B, n] (batched) or [B, n] (broadcast here)
+        B, n = next(a.shape[1:] for a, b in zip(args, in_batched, strict=True) if b)
+        shape = (axis_size, B, n)
+        args = [_bcast(a, b, shape).reshape(axis_size * B, n)
+                for a, b in zip(args, in_batched, strict=True)]
+        sol, bid = fn(*args)
+        return (sol.reshape(shape), bid.reshape(shape)), (True, True)
+
+    return fn
+
+
+def _single_rule(axis_size, in_batched, *args):
+    # vmap of the single-system kernel: broadcast what is not batched, then
+    # one call of the batched kernel on [axis_size, n] arrays.
+    shape = (axis_size, args[0].shape[-1])
+    args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
+    return _batched_fn("auto", len(args) == 3)(*args), (True, True)
 
 
 @jax.custom_batching.custom_vmap
-def _pav(y, w, start):
-    return _pav_single(y, w, start)
+def _core(y, w):
+    return _serial_single(y, w, None)
 
 
-@_pav.def_vmap
-def _pav_batched(axis_size, in_batched, y, w, start):
-    args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
-            for a, b in zip((y, w, start), in_batched)]
-    return lax.map(lambda a: _pav(*a), tuple(args)), (True, True)
+@jax.custom_batching.custom_vmap
+def _core_barriers(y, w, start):
+    return _serial_single(y, w, start)
 
 
-def _pav_single(y, w, start):
-    n = y.shape[0]
-    start = start.at[0].set(True)
-    # stack of blocks: weighted mean, total weight, first element. Carrying means (not sums
-    # of w·y) keeps round-off relative to the spread inside a pool, not to its magnitude: a
-    # congested block of 1000 equal values stays exactly equal in float32.
-    mean = jnp.zeros((n,), y.dtype)
-    sw = jnp.zeros((n,), y.dtype)
-    first = jnp.zeros((n,), jnp.int32)
+_core.def_vmap(_single_rule)
+_core_barriers.def_vmap(_single_rule)
 
-    def push(i, st):
-        mean, sw, first, top = st
-        a, b, f = y[i], w[i], i
 
-        def violates(c):
-            a, b, f, top = c
-            return (top > 0) & ~start[f] & (mean[top - 1] >= a)
+# ---------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------
 
-        def merge(c):
-            a, b, f, top = c
-            W = b + sw[top - 1]
-            return mean[top - 1] + (a - mean[top - 1]) * (b / W), W, first[top - 1], top - 1
 
-        a, b, f, top = lax.while_loop(violates, merge, (a, b, f, top))
-        return mean.at[top].set(a), sw.at[top].set(b), first.at[top].set(f), top + 1
+def _compute_dtype(dtype):
+    """float32/float64 are used as is; narrower floats compute in float32 and
+    integers in the default float type."""
+    if dtype in (jnp.float32, jnp.float64):
+        return jnp.dtype(dtype)
+    if jnp.issubdtype(dtype, jnp.floating):
+        return jnp.dtype(jnp.float32)
+    return jnp.dtype(jax.dtypes.canonicalize_dtype(jnp.float64))
 
-    mean, sw, first, top = lax.fori_loop(0, n, push, (mean, sw, first, jnp.int32(0)))
-    valid = jnp.arange(n) < top
-    flags = jnp.zeros((n,), jnp.int32).at[jnp.where(valid, first, n)].set(1, mode="drop")
-    ids = jnp.cumsum(flags) - 1
-    return mean[ids], ids.astype(jnp.int32)
+
+def _prepare(y, w, start, ndim):
+    y = jnp.asarray(y)
+    w = jnp.asarray(w)
+    if y.ndim != ndim or w.shape != y.shape:
+        raise ValueError(f"pav: expected y and w of the same {ndim}-D shape, "
+                         f"got {y.shape} and {w.shape}")
+    cdt = _compute_dtype(y.dtype)
+    out_dt = y.dtype if jnp.issubdtype(y.dtype, jnp.floating) else cdt
+    if start is not None:
+        start = jnp.asarray(start).astype(bool)
+        if start.shape != y.shape[-1:] and start.shape != y.shape:
+            raise ValueError(f"pav: start must have shape {y.shape[-1:]} or {y.shape}, "
+                             f"got {start.shape}")
+    return y.astype(cdt), w.astype(cdt), start, out_dt
+
+
+def pav(y, w, start=None):
+    """Weighted L2 isotonic (non-decreasing) regression by pool-adjacent-violators.
+
+    Solves ``min_x sum_i w_i (x_i - y_i)^2`` subject to ``x`` non-decreasing
+    (independently on each segment when ``start`` is given).
+
+    Args:
+      y, w: ``[n]`` float arrays, ``w > 0``, finite; float32 or float64
+        (output dtype follows ``y``; ``w`` is cast to it).
+      start: optional bool ``[n]``.  ``start[i]`` True forbids pooling element
+        ``i`` with element ``i - 1`` (a barrier: the regression is then done
+        independently on each segment).  ``start[0]`` is ignored.
+
+    Returns:
+      ``(solution, block_id)``: ``solution`` ``[n]`` with ``y``'s dtype;
+      ``block_id`` int32 ``[n]``, non-decreasing, 0 at element 0, incremented
+      by 1 at the first element of each pool, so
+      ``jax.ops.segment_sum(v, block_id, num_segments=n, indices_are_sorted=True)``
+      sums over pools.
+
+    Pools are maximal: adjacent blocks merge when ``mean(left) >= mean(right)``
+    (tested cross-multiplied, without division), so block means are strictly
+    increasing except across a barrier.
+
+    Not differentiable (data-dependent loops): call it on
+    ``lax.stop_gradient``-ed inputs inside your own ``custom_jvp``/``custom_vjp``.
+    Under ``jax.vmap`` (nested or with only some arguments batched) it runs a
+    batched kernel, see ``pav_batched``.
+    """
+    y, w, start, out_dt = _prepare(y, w, start, 1)
+    if y.shape[0] == 0:
+        return y.astype(out_dt), jnp.zeros(0, _I32)
+    sol, bid = _pav_jit(y, w, start)
+    return sol.astype(out_dt), bid
+
+
+@jax.jit
+def _pav_jit(y, w, start):
+    # One compiled program per shape also for eager calls (un-jitted, the
+    # loops and the ops around them would be dispatched one by one).
+    return _core(y, w) if start is None else _core_barriers(y, w, start)
+
+
+def pav_batched(y, w, start=None, method="auto"):
+    """``pav`` on each row of ``[B, n]`` arrays (what ``jax.vmap(pav)`` runs).
+
+    Args:
+      y, w: ``[B, n]``.
+      start: None, ``[n]`` (shared by all rows) or ``[B, n]``.
+      method: ``"auto"`` (``"serial"`` on CPU, ``"lockstep"`` elsewhere),
+        ``"serial"`` or ``"lockstep"``; see the module docstring.
+    """
+    if method not in ("auto", *_METHODS):
+        raise ValueError(f"pav_batched: unknown method {method!r}")
+    y, w, start, out_dt = _prepare(y, w, start, 2)
+    B, n = y.shape
+    if B == 0 or n == 0:
+        return y.astype(out_dt), jnp.zeros(y.shape, _I32)
+    if start is not None:
+        start = jnp.broadcast_to(start, (B, n))
+    sol, bid = _batched_jit(y, w, start, method)
+    return sol.astype(out_dt), bid
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _batched_jit(y, w, start, method):
+    if start is None:
+        return _batched_fn(method, False)(y, w)
+    return _batched_fn(method, True)(y, w, start)
+
+
+# ---------------------------------------------------------------------------
+# Host backend (optional)
+# ---------------------------------------------------------------------------
+
+
+def _scipy_rows(y, w, start):
+    """numpy: per row, per segment scipy isotonic regression; returns (x, block_id)."""
+    from scipy.optimize import isotonic_regression
+
+    shape = y.shape
+    n = shape[-1]
+    y2 = np.asarray(y, dtype=np.float64).reshape(-1, n)
+    w2 = np.broadcast_to(np.asarray(w, dtype=np.float64), shape).reshape(-1, n)
+    s2 = np.broadcast_to(np.asarray(start, dtype=bool), shape).reshape(-1, n)
+    x = np.empty_like(y2)
+    bid = np.empty(y2.shape, dtype=np.int32)
+    for r in range(y2.shape[0]):
+        cuts = np.flatnonzero(s2[r, 1:]) + 1
+        bounds = np.concatenate([[0], cuts, [n]])
+        nblocks = 0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            res = isotonic_regression(y2[r, a:b], weights=w2[r, a:b])
+            x[r, a:b] = res.x
+            lengths = np.diff(res.blocks)
+            bid[r, a:b] = nblocks + np.repeat(np.arange(lengths.size), lengths)
+            nblocks += lengths.size
+    return x.reshape(shape).astype(np.asarray(y).dtype), bid.reshape(shape)
+
+
+def pav_scipy(y, w, start=None):
+    """Same contract as ``pav``, computed on the host by ``scipy.optimize.isotonic_regression``.
+
+    Optional backend (``jax.pure_callback``; needs scipy; the callback costs
+    ~0.1 ms per call and forces a device-host round trip).  Segments are solved
+    one scipy call each.  Under ``vmap`` the callback receives the whole batch
+    at once (``vmap_method="broadcast_all"``).
+    """
+    y = jnp.asarray(y)
+    w = jnp.asarray(w).astype(y.dtype)
+    if y.ndim != 1 or w.shape != y.shape:
+        raise ValueError(f"pav_scipy: expected 1-D y and w of the same shape, "
+                         f"got {y.shape}, {w.shape}")
+    start = jnp.zeros(y.shape, bool) if start is None else jnp.asarray(start).astype(bool)
+    out = (jax.ShapeDtypeStruct(y.shape, y.dtype), jax.ShapeDtypeStruct(y.shape, jnp.int32))
+    return jax.pure_callback(_scipy_rows, out, y, w, start, vmap_method="broadcast_all")

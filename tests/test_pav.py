@@ -1,0 +1,433 @@
+"""Tests of the PAV kernels in jgranular._pav against scipy.optimize.isotonic_regression."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jax import lax
+from scipy.optimize import isotonic_regression
+
+from jgranular._pav import pav, pav_batched, pav_scipy
+
+# ---------------------------------------------------------------------------
+# independent reference and checks
+# ---------------------------------------------------------------------------
+
+
+def ref_pav(y, w, start=None):
+    """scipy on each segment; block ids from scipy's block boundaries."""
+    y = np.asarray(y, np.float64)
+    w = np.asarray(w, np.float64)
+    n = y.size
+    start = np.zeros(n, bool) if start is None else np.asarray(start, bool)
+    bounds = [0, *(np.flatnonzero(start[1:]) + 1), n]
+    x = np.empty(n)
+    bid = np.empty(n, np.int64)
+    nblocks = 0
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        r = isotonic_regression(y[a:b], weights=w[a:b])
+        x[a:b] = r.x
+        lengths = np.diff(r.blocks)
+        bid[a:b] = nblocks + np.repeat(np.arange(lengths.size), lengths)
+        nblocks += lengths.size
+    return x, bid
+
+
+def check_structure(sol, bid, y, w, start=None, rtol=1e-12):
+    """block_id contract: 0 at the start, +1 at each new pool, pools of the
+    solution, strictly increasing means except across a barrier."""
+    sol = np.asarray(sol, np.float64)
+    bid = np.asarray(bid)
+    y = np.asarray(y, np.float64)
+    w = np.asarray(w, np.float64)
+    n = y.size
+    start = np.zeros(n, bool) if start is None else np.asarray(start, bool)
+    assert bid.dtype == np.int32
+    assert bid[0] == 0
+    d = np.diff(bid)
+    assert set(np.unique(d)) <= {0, 1}
+    # a barrier always starts a new block
+    assert np.all(d[start[1:]] == 1)
+    K = bid[-1] + 1
+    num = np.bincount(bid, w * y, K)
+    den = np.bincount(bid, w, K)
+    means = num / den
+    scale = max(1.0, np.abs(y).max())
+    np.testing.assert_allclose(sol, means[bid], rtol=rtol, atol=rtol * scale)
+    # constant inside each block (exactly: one value written per block)
+    assert np.all(np.diff(sol)[d == 0] == 0)
+    firsts = np.flatnonzero(np.r_[True, d == 1])
+    across_barrier = start[firsts[1:]]
+    assert np.all((np.diff(means) > 0) | across_barrier)
+
+
+def check(y, w, start=None, rtol=1e-12, exact_blocks=True):
+    yj, wj = jnp.asarray(y), jnp.asarray(w)
+    sol, bid = jax.jit(pav)(yj, wj, None if start is None else jnp.asarray(start))
+    assert sol.dtype == yj.dtype and sol.shape == yj.shape
+    x_ref, bid_ref = ref_pav(y, w, start)
+    scale = max(1.0, np.abs(np.asarray(y, np.float64)).max())
+    np.testing.assert_allclose(np.asarray(sol, np.float64), x_ref, rtol=rtol, atol=rtol * scale)
+    if exact_blocks:
+        np.testing.assert_array_equal(np.asarray(bid), bid_ref)
+    check_structure(sol, bid, y, w, start, rtol=rtol)
+    return sol, bid
+
+
+RNG = np.random.default_rng(20240601)
+
+# ---------------------------------------------------------------------------
+# single system
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 257, 4000])
+def test_random_weighted(n):
+    y = RNG.normal(size=n) + np.linspace(0, 2, n)
+    w = RNG.uniform(0.05, 5.0, n)
+    check(y, w)
+
+
+def test_special_inputs():
+    n = 64
+    w = RNG.uniform(0.1, 3.0, n)
+    check(np.sort(RNG.normal(size=n)), w)  # already sorted: n blocks
+    check(np.sort(RNG.normal(size=n))[::-1].copy(), w)  # reversed: one block
+    # constant input: one pool (ties merge).  Integer weights keep every sum
+    # exact; with arbitrary weights rounding makes "equal" means differ by an
+    # ulp, and then neither scipy nor this kernel need give one pool.
+    sol, bid = check(np.full(n, 2.5), RNG.integers(1, 9, n).astype(np.float64))
+    assert np.all(np.asarray(bid) == 0)
+    sol, bid = jax.jit(pav)(np.full(n, 2.5), w)
+    np.testing.assert_allclose(np.asarray(sol), 2.5, rtol=1e-15)
+    check(np.array([2.0, 1.0]), np.array([1.0, 3.0]))
+    check(np.array([1.0, 2.0]), np.array([1.0, 3.0]))
+    check(np.array([4.0]), np.array([0.5]))
+
+
+def test_ties_pool_maximally():
+    # integer data and power-of-two weights: every sum and product is exact
+    y = RNG.integers(0, 4, 200).astype(np.float64)
+    w = 2.0 ** RNG.integers(0, 3, 200)
+    check(y, w)
+    sol, bid = check(np.array([1.0, 1.0, 2.0, 2.0, 2.0, 3.0]), np.ones(6))
+    np.testing.assert_array_equal(np.asarray(bid), [0, 0, 1, 1, 1, 2])
+    # mean(left) == mean(right) after pooling: they merge
+    sol, bid = check(np.array([3.0, 1.0, 2.0, 2.0]), np.array([1.0, 1.0, 1.0, 2.0]))
+    np.testing.assert_array_equal(np.asarray(bid), [0, 0, 0, 0])
+
+
+def test_large_dynamic_range():
+    n = 300
+    y = RNG.normal(size=n) * 10.0 ** RNG.uniform(-8, 8, n)
+    w = 10.0 ** RNG.uniform(-6, 6, n)
+    check(y, w, rtol=1e-9)
+
+
+@pytest.mark.parametrize("p", [0.03, 0.3, 1.0])
+def test_barriers(p):
+    n = 257
+    y = RNG.normal(size=n) + np.linspace(0, 1, n)
+    w = RNG.uniform(0.1, 2.0, n)
+    start = RNG.random(n) < p
+    sol, bid = check(y, w, start)
+    if p == 1.0:
+        np.testing.assert_allclose(np.asarray(sol), y)
+        np.testing.assert_array_equal(np.asarray(bid), np.arange(n))
+
+
+def test_start0_ignored():
+    y = RNG.normal(size=50)
+    w = RNG.uniform(0.1, 2.0, 50)
+    s = RNG.random(50) < 0.2
+    s0, s1 = s.copy(), s.copy()
+    s0[0], s1[0] = False, True
+    a = jax.jit(pav)(y, w, s0)
+    b = jax.jit(pav)(y, w, s1)
+    np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
+    np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+
+
+def test_float32_in_float32_out():
+    n = 500
+    y = (RNG.normal(size=n) + np.linspace(0, 2, n)).astype(np.float32)
+    w = RNG.uniform(0.1, 2.0, n).astype(np.float32)
+    sol, bid = check(y, w, rtol=2e-5, exact_blocks=False)
+    assert sol.dtype == jnp.float32 and bid.dtype == jnp.int32
+    start = RNG.random(n) < 0.05
+    sol, bid = check(y, w, start, rtol=2e-5, exact_blocks=False)
+    assert sol.dtype == jnp.float32
+    # float64 weights are cast to y's dtype
+    sol, _ = pav(jnp.asarray(y), jnp.asarray(w, jnp.float64))
+    assert sol.dtype == jnp.float32
+
+
+def test_other_dtypes():
+    y = RNG.normal(size=20)
+    w = RNG.uniform(0.5, 2.0, 20)
+    sol, bid = pav(jnp.asarray(y, jnp.float16), jnp.asarray(w, jnp.float16))
+    assert sol.dtype == jnp.float16  # computed in float32, returned as float16
+    np.testing.assert_allclose(np.asarray(sol, np.float64), ref_pav(y, w)[0], rtol=2e-2, atol=2e-2)
+    yi = RNG.integers(0, 5, 20)
+    sol, bid = pav(jnp.asarray(yi), jnp.ones(20))
+    assert jnp.issubdtype(sol.dtype, jnp.floating)
+    np.testing.assert_allclose(np.asarray(sol), ref_pav(yi, np.ones(20))[0], rtol=1e-12)
+
+
+def test_eager_and_empty():
+    y = RNG.normal(size=9)
+    sol, bid = pav(y, np.ones(9))
+    x_ref, bid_ref = ref_pav(y, np.ones(9))
+    np.testing.assert_allclose(np.asarray(sol), x_ref, rtol=1e-12)
+    sol, bid = pav(jnp.zeros(0), jnp.zeros(0))
+    assert sol.shape == (0,) and bid.shape == (0,)
+    with pytest.raises(ValueError):
+        pav(jnp.zeros((2, 3)), jnp.zeros((2, 3)))
+
+
+def test_inside_scan():
+    """Called every step of a scan, as the simulator does."""
+    n, T = 200, 20
+    x0 = np.sort(RNG.normal(size=n))
+    v = RNG.normal(size=n)
+    m = RNG.uniform(0.5, 1.5, n)
+    gaps = np.full(n, 0.002).cumsum()
+
+    @jax.jit
+    def run(x0, v, m):
+        def step(x, _):
+            s, b = pav(x + 0.05 * v - gaps, m)
+            return s + gaps, b[-1]
+        return lax.scan(step, x0, None, length=T)
+
+    x, nblocks = run(x0, v, m)
+    xr = x0
+    for t in range(T):
+        s, b = ref_pav(xr + 0.05 * v - gaps, m)
+        xr = s + gaps
+        assert nblocks[t] == b[-1]
+    np.testing.assert_allclose(np.asarray(x), xr, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.sampled_from([1, 2, 3, 5, 8, 31]),
+    seed=st.integers(0, 2**31 - 1),
+    ints=st.booleans(),
+    p=st.sampled_from([0.0, 0.2]),
+)
+def test_hypothesis(n, seed, ints, p):
+    rng = np.random.default_rng(seed)
+    if ints:  # exact arithmetic: block ids must match scipy's
+        y = rng.integers(-3, 4, n).astype(np.float64)
+        w = 2.0 ** rng.integers(-2, 3, n)
+    else:
+        y = rng.standard_normal(n) * 10.0 ** rng.uniform(-3, 3)
+        w = 10.0 ** rng.uniform(-2, 2, n)
+    start = rng.random(n) < p
+    check(y, w, start, rtol=1e-10, exact_blocks=ints)
+
+
+# ---------------------------------------------------------------------------
+# batched
+# ---------------------------------------------------------------------------
+
+
+def _loop(y, w, start=None):
+    sols, bids = zip(*[ref_pav(y[r], w[r], None if start is None else start[r])
+                       for r in range(y.shape[0])], strict=True)
+    return np.stack(sols), np.stack(bids)
+
+
+def _assert_batch(out, ref, rtol=1e-12):
+    np.testing.assert_allclose(np.asarray(out[0]), ref[0], rtol=rtol, atol=rtol)
+    np.testing.assert_array_equal(np.asarray(out[1]), ref[1])
+
+
+B, N = 6, 37
+YB = RNG.normal(size=(B, N)) + np.linspace(0, 1, N)
+WB = RNG.uniform(0.1, 2.0, (B, N))
+SB = RNG.random((B, N)) < 0.1
+
+
+def test_vmap_equals_loop():
+    _assert_batch(jax.jit(jax.vmap(pav))(YB, WB), _loop(YB, WB))
+    _assert_batch(jax.jit(jax.vmap(pav))(YB, WB, SB), _loop(YB, WB, SB))
+
+
+def test_vmap_partially_batched():
+    bw = np.broadcast_to(WB[0], (B, N))
+    by = np.broadcast_to(YB[0], (B, N))
+    bs = np.broadcast_to(SB[0], (B, N))
+    f = jax.jit(jax.vmap(pav, in_axes=(0, None)))
+    _assert_batch(f(YB, WB[0]), _loop(YB, bw))
+    f = jax.jit(jax.vmap(pav, in_axes=(None, 0)))
+    _assert_batch(f(YB[0], WB), _loop(by, WB))
+    f = jax.jit(jax.vmap(pav, in_axes=(0, None, None)))
+    _assert_batch(f(YB, WB[0], SB[0]), _loop(YB, bw, bs))
+    f = jax.jit(jax.vmap(pav, in_axes=(None, None, 0)))
+    _assert_batch(f(YB[0], WB[0], SB), _loop(by, bw, SB))
+    # batch axis not in front
+    f = jax.jit(jax.vmap(pav, in_axes=(1, 1), out_axes=1))
+    out = f(YB.T, WB.T)
+    _assert_batch((out[0].T, out[1].T), _loop(YB, WB))
+
+
+def test_nested_vmap():
+    A = 3
+    Y3 = RNG.normal(size=(A, B, N))
+    S3 = RNG.random((A, B, N)) < 0.1
+    flat = lambda a: a.reshape(A * B, N)  # noqa: E731
+    f = jax.jit(jax.vmap(jax.vmap(pav)))
+    out = f(Y3, np.broadcast_to(WB, (A, B, N)))
+    ref = _loop(flat(Y3), flat(np.broadcast_to(WB, (A, B, N))))
+    _assert_batch((flat(out[0]), flat(out[1])), ref)
+    # inner vmap over rows with shared w, outer over y and start
+    f = jax.jit(jax.vmap(jax.vmap(pav, in_axes=(0, None, 0)), in_axes=(0, None, 0)))
+    out = f(Y3, WB[0], S3)
+    ref = _loop(flat(Y3), np.broadcast_to(WB[0], (A * B, N)), flat(S3))
+    _assert_batch((flat(out[0]), flat(out[1])), ref)
+    # outer batch over w only
+    f = jax.jit(jax.vmap(jax.vmap(pav, in_axes=(0, None)), in_axes=(None, 0)))
+    out = f(YB, WB[:A])
+    ref = _loop(np.broadcast_to(YB, (A, B, N)).reshape(-1, N),
+                np.repeat(WB[:A], B, axis=0))
+    _assert_batch((flat(out[0]), flat(out[1])), ref)
+
+
+@pytest.mark.parametrize("method", ["serial", "lockstep"])
+def test_batched_methods(method):
+    y = np.concatenate([YB, np.sort(YB, axis=1), np.full((1, N), 1.0)])
+    w = np.concatenate([WB, WB, np.ones((1, N))])
+    s = np.concatenate([SB, np.zeros_like(SB), np.zeros((1, N), bool)])
+    f = jax.jit(pav_batched, static_argnames="method")
+    _assert_batch(f(y, w, method=method), _loop(y, w))
+    _assert_batch(f(y, w, s, method=method), _loop(y, w, s))
+    # shared start
+    _assert_batch(f(y, w, s[0], method=method), _loop(y, w, np.broadcast_to(s[0], y.shape)))
+    out = f(y.astype(np.float32), w.astype(np.float32), method=method)
+    assert out[0].dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(out[0]), _loop(y, w)[0], rtol=1e-5, atol=1e-5)
+    for m in (1, 2):  # shortest rows
+        _assert_batch(f(y[:, :m], w[:, :m], method=method), _loop(y[:, :m], w[:, :m]))
+
+
+def test_vmap_inside_scan():
+    T = 5
+    v = RNG.normal(size=(B, N))
+
+    @jax.jit
+    def run(y):
+        def step(x, _):
+            s, b = jax.vmap(pav)(x + 0.1 * v, WB)
+            return s, b[:, -1]
+        return lax.scan(step, y, None, length=T)
+
+    x, nb = run(YB)
+    xr = YB
+    for t in range(T):
+        xr, br = _loop(xr + 0.1 * v, WB)
+        np.testing.assert_array_equal(np.asarray(nb[t]), br[:, -1])
+    np.testing.assert_allclose(np.asarray(x), xr, rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# host backend
+# ---------------------------------------------------------------------------
+
+
+def test_pav_scipy_matches():
+    y, w, s = YB[0], WB[0], SB[0]
+    sol, bid = jax.jit(pav_scipy)(y, w, s)
+    x_ref, bid_ref = ref_pav(y, w, s)
+    np.testing.assert_allclose(np.asarray(sol), x_ref, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(bid), bid_ref)
+    assert bid.dtype == jnp.int32
+    out = jax.jit(jax.vmap(pav_scipy, in_axes=(0, None)))(YB, WB[0])
+    _assert_batch(out, _loop(YB, np.broadcast_to(WB[0], YB.shape)))
+    sol32, _ = pav_scipy(jnp.asarray(y, jnp.float32), jnp.asarray(w, jnp.float32))
+    assert sol32.dtype == jnp.float32
+
+
+# ---------------------------------------------------------------------------
+# differentiation contract
+# ---------------------------------------------------------------------------
+
+
+def test_stop_gradient_and_custom_jvp_pattern():
+    """The kernel is not differentiated: callers stop gradients and supply
+    the block-averaging derivative through a custom_jvp, using block_id."""
+
+    @jax.custom_jvp
+    def project(y, w):
+        return pav(y, w)[0]
+
+    @project.defjvp
+    def project_jvp(primals, tangents):
+        y, w = primals
+        dy, _ = tangents  # w treated as a constant here
+        s, b = pav(lax.stop_gradient(y), lax.stop_gradient(w))
+        n = y.shape[0]
+        num = jax.ops.segment_sum(w * dy, b, num_segments=n, indices_are_sorted=True)
+        den = jax.ops.segment_sum(w, b, num_segments=n, indices_are_sorted=True)
+        return s, num[b] / den[b]
+
+    y = jnp.asarray(RNG.normal(size=40))
+    w = jnp.asarray(RNG.uniform(0.5, 2.0, 40))
+    c = jnp.asarray(RNG.normal(size=40))
+    loss = lambda y: jnp.sum(c * project(y, w))  # noqa: E731
+    g = jax.grad(loss)(y)
+    eps = 1e-6
+    fd = np.array([(loss(y.at[i].add(eps)) - loss(y.at[i].add(-eps))) / (2 * eps)
+                   for i in range(5)])
+    np.testing.assert_allclose(np.asarray(g[:5]), fd, rtol=1e-6, atol=1e-8)
+    # gradients through stop_gradient'ed inputs are fine (zero)
+    g0 = jax.grad(lambda y: pav(lax.stop_gradient(y), w)[0].sum())(y)
+    assert np.all(np.asarray(g0) == 0)
+
+
+# ---------------------------------------------------------------------------
+# compiled-code properties that the speed depends on (XLA:CPU)
+# ---------------------------------------------------------------------------
+
+
+def _hlo(f, *args):
+    return jax.jit(f).lower(*args).compile().as_text()
+
+
+def _big_copies(txt, sizes):
+    pat = re.compile(r"= (?:f32|f64|s32|pred)\[([0-9,]+)\][^ ]* copy\(")
+    found = []
+    for m in pat.finditer(txt):
+        numel = int(np.prod([int(d) for d in m.group(1).split(",")]))
+        if numel in sizes:
+            found.append(m.group(0))
+    return found
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU codegen property")
+def test_no_whole_array_copies_and_one_kernel_per_loop_nest():
+    n = 263
+    y, w, s = jnp.zeros(n), jnp.ones(n), jnp.zeros(n, bool)
+    Y, W, S = jnp.zeros((3, n)), jnp.ones((3, n)), jnp.zeros((3, n), bool)
+    cases = {
+        "single": _hlo(pav, y, w),
+        "single_barriers": _hlo(pav, y, w, s),
+        "serial_rows": _hlo(lambda a, b, c: pav_batched(a, b, c, method="serial"), Y, W, S),
+        "lockstep": _hlo(lambda a, b, c: pav_batched(a, b, c, method="lockstep"), Y, W, S),
+    }
+    for name, txt in cases.items():
+        assert not _big_copies(txt, {n, 3 * n, 2 * 3 * n}), name
+    # The serial loop nests must each compile to a single kernel: XLA:CPU
+    # tags them xla_cpu_small_call, and no while op is left in the entry
+    # computation.  (Skipped if this XLA has no such pass.)
+    for name in ["single", "single_barriers", "serial_rows"]:
+        txt = cases[name]
+        if "xla_cpu_small_call" not in txt:
+            pytest.skip("this XLA:CPU does not hoist small while loops")
+        entry = txt[txt.index("\nENTRY"):]
+        assert " while(" not in entry, f"{name}: a PAV loop runs op by op (byte budget exceeded)"
