@@ -47,9 +47,10 @@ def block_mean(y, w, ids):
 def _pav_accurate(y, w, start):
     """``_pav.pav``; below float64, each pool's mean corrected by an accurate sum.
 
-    The kernel accumulates each pool's mean in one running update, so in float32 a pool of
-    k elements can be off by up to ~k·eps (measured 1e-3 at k = 1e5 with a running sum of
-    w·y: a congested block of 1e5 particles then sat 1e-4 off, ten times its half-spacing,
+    The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
+    once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
+    size, and the bias recurs every step (measured 1e-3 at k = 1e5: a congested block of 1e5
+    particles then sat 1e-4 off, ten times its half-spacing,
     the particles beside the force's switch point felt the wrong sign, and X was off by 0.5
     at t = 3). Below float64 the mean is corrected by the weighted mean of the residuals
     y − S (as small as the spread of the data in the pool, not as large as the data), summed
@@ -57,12 +58,13 @@ def _pav_accurate(y, w, start):
     Where the corrected means of two neighbouring pools come out of order (the kernel's
     rounding split a near-tie), a second PAV pass over the pools merges them, so the result
     stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
-    apart by less than its error) is not undone. float64 is returned exactly as the kernel
-    computed it.
+    apart by less than its error) is not undone. Small n is corrected too: a pool of 20
+    equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4 uncorrected
+    (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
     """
     S, ids = _pav.pav(y, w, start)
     n = y.shape[-1]
-    if jnp.finfo(S.dtype).bits >= 64 or n < 64:
+    if jnp.finfo(S.dtype).bits >= 64:
         return S, ids
     first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
     last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
