@@ -136,13 +136,20 @@ def test_multistart_from_a_bad_guess(scene, clean):
 
 @pytest.mark.slow
 def test_multistart_vmap_equals_sequential():
-    small = jg.two_blocks(20)  # vmap of the while_loop PAV costs O(n²) per projection
+    small = jg.two_blocks(20)  # small: the fit runs twice, batched and one start at a time
     X = _observe(small, jg.SwitchingForce(*TRUTH), 4)
     kw = dict(method="levenberg-marquardt", n_starts=3, start_spread=2.0)
     a = jg.fit(small, jg.SwitchingForce(*START), T_OBS, X, start_batch=1, **kw)
     b = jg.fit(small, jg.SwitchingForce(*START), T_OBS, X, start_batch=None, **kw)
-    np.testing.assert_allclose(float(a.force.alpha), float(b.force.alpha), rtol=1e-9)
-    assert a.n_iter == b.n_iter
+    # The batched simulation rounds differently from the single one (X agrees to ~1e-15, not
+    # bitwise) and each start stops on a step below xtol = 1e-8: the fits agree to xtol.
+    # Starts that reach the same minimum tie in loss to round-off, so which of them is "best"
+    # (and its n_iter) is not compared.
+    for name in ("alpha", "t_star"):
+        np.testing.assert_allclose(float(getattr(a.force, name)), float(getattr(b.force, name)),
+                                   rtol=1e-8)
+    np.testing.assert_allclose(float(a.loss), float(b.loss), rtol=1e-8)
+    assert a.converged and b.converged
 
 
 def test_joint_gap_fit():
