@@ -4,9 +4,12 @@ Forward at N in {1e3, 1e4, 1e5}: jgranular (jit), scipy.optimize.isotonic_regres
 sklearn, jaxopt's isotonic_l2_pav (unweighted; its grad builds a dense N×N Jacobian, so it is
 capped), a plain numpy stack PAV, and a naive single lax.while_loop PAV. jgranular's VJP
 (grad of a scalar loss) against its forward. Vmapped at B in {64, 1024}, N = 1000: jgranular
-under vmap vs a Python loop over scipy vs vmap of the naive while loop (timed on 8 rows and
-extrapolated: batching its data-dependent loop masks the whole batch every iteration).
-All ratios are to scipy, measured in this run. float64 (this script enables x64).
+under vmap vs a Python loop over scipy vs vmap of the naive while loop (timed
+on all rows: batching its data-dependent loop masks the whole batch every iteration), vs
+the lockstep batched kernel (``pav_batched(method="lockstep")``, the default off CPU). The
+optional host backend (``pav_scipy``, scipy through ``pure_callback``) is timed beside the
+native kernel. All ratios are to scipy, measured in this run. float64 (this script enables
+x64).
 
     python benchmarks/bench_projection.py [--quick]    # or: jgranular bench projection
 """
@@ -31,6 +34,7 @@ from jax import lax  # noqa: E402
 from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
 
 import jgranular as jg  # noqa: E402
+from jgranular import _pav  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -67,8 +71,38 @@ def numpy_pav(y, w):
     return np.repeat(means, counts)
 
 
+def naive_single_loop_pav(y, w):
+    """The PAV one writes first: one lax.while_loop whose every iteration either merges the top
+    two blocks of a stack (means compared with a division) or pushes the next element; the
+    solution rebuilt with jnp.repeat. Under vmap every iteration rewrites whole [B, n] stacks
+    (MODEL.md §6's 6 000–27 000 ns per element)."""
+    n = y.shape[0]
+
+    def violated(k, S, W):
+        a, b = jnp.maximum(k - 2, 0), jnp.maximum(k - 1, 0)
+        return (k >= 2) & (S[a] / W[a] >= S[b] / W[b])
+
+    def body(c):
+        i, k, S, W, C = c
+        a, b = jnp.maximum(k - 2, 0), jnp.maximum(k - 1, 0)
+        m = violated(k, S, W)
+        j = jnp.minimum(i, n - 1)
+        slot = jnp.where(m, a, k)
+        S = S.at[slot].set(jnp.where(m, S[a] + S[b], w[j] * y[j]))
+        W = W.at[slot].set(jnp.where(m, W[a] + W[b], w[j]))
+        C = C.at[slot].set(jnp.where(m, C[a] + C[b], 1))
+        return i + jnp.where(m, 0, 1), k + jnp.where(m, -1, 1), S, W, C
+
+    z = jnp.zeros(n, y.dtype)
+    _, k, S, W, C = lax.while_loop(lambda c: (c[0] < n) | violated(*c[1:4]), body,
+                                   (0, 0, z, z, jnp.zeros(n, jnp.int32)))
+    C = jnp.where(jnp.arange(n) < k, C, 0)
+    return jnp.repeat(S / jnp.where(C > 0, W, 1.0), C, total_repeat_length=n)
+
+
 def naive_while_pav(y, w):
-    """A straightforward lax.while_loop PAV (sums, a stack, one element per iteration)."""
+    """A more careful lax.while_loop PAV: sums on a stack, one element per outer iteration,
+    merges in a nested while_loop, cross-multiplied test."""
     n = y.shape[0]
 
     def cond(c):
@@ -115,7 +149,9 @@ def main(argv=None):
 
     jg_fwd = jax.jit(jg.isotonic_regression)
     jg_vjp = jax.jit(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
+    host = jax.jit(lambda y, w: _pav.pav_scipy(y, w)[0])
     naive = jax.jit(naive_while_pav)
+    naive1 = jax.jit(naive_single_loop_pav)
     jx_fwd = jax.jit(isotonic_l2_pav)
     jx_grad = jax.jit(jax.grad(lambda y: jnp.vdot(isotonic_l2_pav(y), y)))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -127,13 +163,16 @@ def main(argv=None):
         y, w = data(n, rng)
         yj, wj = jnp.asarray(y), jnp.asarray(w)
         ref = scipy_iso(y, weights=w).x
-        assert np.allclose(np.asarray(jg_fwd(yj, wj)), ref, atol=1e-10)
+        for f in (jg_fwd, naive, naive1):
+            assert np.allclose(np.asarray(f(yj, wj)), ref, atol=1e-10)
         t_sc = timeit(lambda: scipy_iso(y, weights=w).x)
         cands = [("scipy isotonic_regression (C++)", t_sc),
                  ("jgranular forward (jit)", timeit(jg_fwd, yj, wj)),
                  ("jgranular VJP (grad, jit)", timeit(jg_vjp, yj, wj)),
+                 ("host backend pav_scipy (pure_callback)", timeit(host, yj, wj)),
                  ("sklearn isotonic_regression", timeit(lambda: sk_iso(y, sample_weight=w))),
-                 ("naive lax.while_loop PAV (jit)", timeit(naive, yj, wj))]
+                 ("naive lax.while_loop PAV (jit)", timeit(naive, yj, wj)),
+                 ("naive single-loop PAV (jit)", timeit(naive1, yj, wj))]
         # jaxopt's PAV runs in Python without numba (its numba path fails on current JAX):
         # seconds per call from N = 1e4, so it is timed once and capped
         if n <= 10000:
@@ -156,19 +195,29 @@ def main(argv=None):
     n = 1000
     jg_vmap = jax.jit(jax.vmap(jg.isotonic_regression))
     naive_vmap = jax.jit(jax.vmap(naive_while_pav))
+    naive1_vmap = jax.jit(jax.vmap(naive_single_loop_pav))
+    lock = jax.jit(lambda Y, W: _pav.pav_batched(Y, W, method="lockstep")[0])
     for B in batches:
         Y = np.stack([data(n, rng)[0] for _ in range(B)])
         W = rng.uniform(0.5, 2.0, (B, n))
         t_loop = timeit(lambda: [scipy_iso(Y[i], weights=W[i]).x for i in range(B)], repeat=5)
         t_jg = timeit(jg_vmap, jnp.asarray(Y), jnp.asarray(W), repeat=5)
-        k = 8
-        t_naive = timeit(naive_vmap, jnp.asarray(Y[:k]), jnp.asarray(W[:k]), repeat=3) * B / k
+        Yj, Wj = jnp.asarray(Y), jnp.asarray(W)
+        assert np.allclose(np.asarray(jg_vmap(Yj, Wj)[-1]), scipy_iso(Y[-1], weights=W[-1]).x)
+        t_lock = timeit(lock, Yj, Wj, repeat=5)
+        # seconds per call at B = 1024: one sample of one call
+        few = dict(repeat=3 if B <= 64 else 1, min_time=0.05 if B <= 64 else 0)
+        t_naive = timeit(naive_vmap, Yj, Wj, **few)
+        t_naive1 = timeit(naive1_vmap, Yj, Wj, **few)
         for name, t in (("loop over scipy", t_loop), ("jgranular vmap", t_jg),
-                        (f"naive vmap(while_loop) (extrapolated from {k} rows)", t_naive)):
+                        ("jgranular pav_batched lockstep", t_lock),
+                        ("naive vmap(nested while_loop)", t_naive),
+                        ("naive vmap(single while_loop)", t_naive1)):
             rows.append({"kind": "vmap", "B": B, "n": n, "method": name, "seconds": t,
                          "ratio_to_scipy_loop": t / t_loop})
             print(f"B={B:5d} {name:50s} {t * 1e3:9.2f} ms {t / t_loop:7.2f}")
-        print(f"        naive vmap / jgranular vmap = {t_naive / t_jg:.0f}×")
+        print(f"        naive vmap / jgranular vmap = {t_naive / t_jg:.0f}× (nested loop), "
+              f"{t_naive1 / t_jg:.0f}× (single loop)")
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / ("projection_quick.json" if args.quick else "projection.json")
     path.write_text(json.dumps({"machine": platform.processor() or platform.machine(),

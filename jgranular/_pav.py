@@ -192,27 +192,33 @@ def _serial_build(y, w, start, row_len=None):
     carry = lax.while_loop(lambda c: c[0] < n_i, outer_body, carry)
     _, f, _, S, W, _, _, _, sol, bid = carry
     # The last block [f, n-1] is not recorded: it is handed to the fill as is.
-    return sol, bid, f, S / W
+    return sol, bid, f, S / W, W
 
 
-def _serial_fill(sol, bid, w, f, m):
-    """Walk the recorded blocks right to left; write means and block ids.
+def _serial_fill(sol, bid, w, f, m, W, with_weights):
+    """Walk the recorded blocks right to left; write means and block ids (and pool weights).
 
-    ``f, m``: first index and mean of the last block (not recorded in the
-    buffers).  Block ids are written as 0, -1, -2, ... from the right (the
-    number of blocks is not tracked, to keep the build loop small); callers
-    shift them with ``bid - bid[first element of the row]``.
+    ``f, m, W``: first index, mean and weight of the last block (not recorded
+    in the buffers).  Block ids are written as 0, -1, -2, ... from the right
+    (the number of blocks is not tracked, to keep the build loop small);
+    callers shift them with ``bid - bid[first element of the row]``.  With
+    ``with_weights`` (static) a third buffer gets each element's pool weight;
+    without, that buffer is a [1] dummy (XLA does not remove a dead loop
+    buffer by itself, so it is kept out of the loop instead).
     """
     n = sol.shape[0]
 
     def block_body(c):
-        e, f, m, j, sol, bid = c
+        e, f, m, W, j, sol, bid, wsum = c
 
         def fill_body(c):
-            i, sol, bid = c
-            return i - 1, _wr(sol, i, m), _wr(bid, i, j)
+            i, sol, bid, wsum = c
+            if with_weights:
+                wsum = _wr(wsum, i, W)
+            return i - 1, _wr(sol, i, m), _wr(bid, i, j), wsum
 
-        e, sol, bid = lax.while_loop(lambda c: c[0] >= f, fill_body, (e, sol, bid))
+        e, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= f, fill_body,
+                                           (e, sol, bid, wsum))
         # e = f - 1 ends the next block.  Its record is read from the buffers
         # the fill loop returned (positions < f, not written yet): reading the
         # buffers from before the in-place fill would make XLA copy them.
@@ -220,36 +226,38 @@ def _serial_fill(sol, bid, w, f, m):
         S = _rd(sol, e)
         f = _rd(bid, e)
         W = jnp.where(f < e, _rd(sol, f), _rd(w, e))
-        return e, f, S / W, j - 1, sol, bid
+        return e, f, S / W, W, j - 1, sol, bid, wsum
 
-    carry = (_I32(n - 1), f, m, _I32(0), sol, bid)
-    _, _, _, _, sol, bid = lax.while_loop(lambda c: c[0] >= 0, block_body, carry)
-    return sol, bid
+    # every element is written; ones, not zeros: a second zeros broadcast would be merged with
+    # the one that initialised sol, and XLA would then copy it to get two buffers
+    wsum = jnp.ones(n if with_weights else 1, sol.dtype)
+    carry = (_I32(n - 1), f, m, W, _I32(0), sol, bid, wsum)
+    _, _, _, _, _, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= 0, block_body, carry)
+    return (sol, bid, wsum) if with_weights else (sol, bid)
 
 
-def _serial_flat(y, w, start, row_len=None):
+def _serial_flat(y, w, start, row_len=None, with_weights=False):
     """Serial PAV of a 1-D sequence (segments split at ``start`` and at
     multiples of ``row_len``).
 
-    Returns (solution, descending block ids); see ``_serial_fill``.
+    Returns (solution, descending block ids[, pool weights]); see ``_serial_fill``.
     """
-    sol, bid, f, m = _serial_build(y, w, start, row_len)
-    return _serial_fill(sol, bid, w, f, m)
+    sol, bid, f, m, W = _serial_build(y, w, start, row_len)
+    return _serial_fill(sol, bid, w, f, m, W, with_weights)
 
 
-def _serial_single(y, w, start):
-    sol, bid = _serial_flat(y, w, start)
-    return sol, bid - bid[0]
+def _serial_single(y, w, start, with_weights):
+    sol, bid, *wsum = _serial_flat(y, w, start, with_weights=with_weights)
+    return (sol, bid - bid[0], *wsum)
 
 
-def _serial_rows(y, w, start):
+def _serial_rows(y, w, start, with_weights):
     """[B, n] problem as one serial pass over the concatenated rows."""
     B, n = y.shape
     flags = None if start is None else jnp.broadcast_to(start, (B, n)).reshape(B * n)
-    sol, bid = _serial_flat(y.reshape(B * n), w.reshape(B * n), flags, row_len=n)
-    sol = sol.reshape(B, n)
-    bid = bid.reshape(B, n)
-    return sol, bid - bid[:, :1]
+    sol, bid, *wsum = (a.reshape(B, n) for a in _serial_flat(
+        y.reshape(B * n), w.reshape(B * n), flags, row_len=n, with_weights=with_weights))
+    return (sol, bid - bid[:, :1], *wsum)
 
 
 # ---------------------------------------------------------------------------
@@ -260,7 +268,7 @@ _LOCKSTEP_CHUNK = 16
 _PIB = "promise_in_bounds"
 
 
-def _lockstep_rows(y, w, start):
+def _lockstep_rows(y, w, start, with_weights):
     """[B, n] problem with all rows advanced together, one action per trip."""
     B, n = y.shape
     dt = y.dtype
@@ -334,13 +342,16 @@ def _lockstep_rows(y, w, start):
     # Rebuild: slot j < K holds block j (its first index in column 2).
     stack = stack.reshape(B, n, 3)
     means = stack[:, :, 0] / stack[:, :, 1]
+    weights = stack[:, :, 1]
     slot = jnp.arange(n, dtype=_I32)
     first = stack[:, :, 2].astype(_I32)
     first = jnp.where((slot[None, :] >= 1) & (slot[None, :] <= k[:, None]), first, n)
     flags = jnp.zeros((B, n + 1), _I32).at[jnp.arange(B)[:, None], first].set(1, mode="drop")
     bid = jnp.cumsum(flags[:, :n], axis=1, dtype=_I32)
     sol = jnp.take_along_axis(means, bid, axis=1, mode="clip")
-    return sol, bid
+    if not with_weights:
+        return sol, bid
+    return sol, bid, jnp.take_along_axis(weights, bid, axis=1, mode="clip")
 
 
 # ---------------------------------------------------------------------------
@@ -350,9 +361,11 @@ def _lockstep_rows(y, w, start):
 _METHODS = {"serial": _serial_rows, "lockstep": _lockstep_rows}
 
 
-def _batched_auto(y, w, start):
+def _batched_auto(y, w, start, with_weights):
     # Chosen when lowering: the serial kernel on CPU, lockstep elsewhere.
-    return lax.platform_dependent(y, w, start, cpu=_serial_rows, default=_lockstep_rows)
+    return lax.platform_dependent(
+        y, w, start, cpu=functools.partial(_serial_rows, with_weights=with_weights),
+        default=functools.partial(_lockstep_rows, with_weights=with_weights))
 
 
 def _bcast(x, batched, shape):
@@ -360,7 +373,7 @@ def _bcast(x, batched, shape):
 
 
 @functools.cache
-def _batched_fn(method, barriers):
+def _batched_fn(method, barriers, with_weights=False):
     """custom_vmap'd kernel on [B, n] arrays: ``fn(y, w)`` or ``fn(y, w, start)``.
 
     A vmap over it (nested vmap of ``pav``) folds the new batch axis into the
@@ -371,7 +384,7 @@ def _batched_fn(method, barriers):
 
     def fn(*args):
         y, w = args[:2]
-        return impl(y, w, args[2] if barriers else None)
+        return impl(y, w, args[2] if barriers else None, with_weights)
 
     fn = jax.custom_batching.custom_vmap(fn)
 
@@ -382,32 +395,31 @@ def _batched_fn(method, barriers):
         shape = (axis_size, B, n)
         args = [_bcast(a, b, shape).reshape(axis_size * B, n)
                 for a, b in zip(args, in_batched, strict=True)]
-        sol, bid = fn(*args)
-        return (sol.reshape(shape), bid.reshape(shape)), (True, True)
+        out = tuple(a.reshape(shape) for a in fn(*args))
+        return out, (True,) * len(out)
 
     return fn
 
 
-def _single_rule(axis_size, in_batched, *args):
-    # vmap of the single-system kernel: broadcast what is not batched, then
-    # one call of the batched kernel on [axis_size, n] arrays.
-    shape = (axis_size, args[0].shape[-1])
-    args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
-    return _batched_fn("auto", len(args) == 3)(*args), (True, True)
+@functools.cache
+def _core(barriers, with_weights):
+    """custom_vmap'd single-system kernel: ``fn(y, w)`` or ``fn(y, w, start)``."""
 
+    def fn(*args):
+        return _serial_single(args[0], args[1], args[2] if barriers else None, with_weights)
 
-@jax.custom_batching.custom_vmap
-def _core(y, w):
-    return _serial_single(y, w, None)
+    fn = jax.custom_batching.custom_vmap(fn)
 
+    @fn.def_vmap
+    def rule(axis_size, in_batched, *args):
+        # vmap of the single-system kernel: broadcast what is not batched, then
+        # one call of the batched kernel on [axis_size, n] arrays.
+        shape = (axis_size, args[0].shape[-1])
+        args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
+        out = _batched_fn("auto", barriers, with_weights)(*args)
+        return out, (True,) * len(out)
 
-@jax.custom_batching.custom_vmap
-def _core_barriers(y, w, start):
-    return _serial_single(y, w, start)
-
-
-_core.def_vmap(_single_rule)
-_core_barriers.def_vmap(_single_rule)
+    return fn
 
 
 # ---------------------------------------------------------------------------
@@ -441,7 +453,7 @@ def _prepare(y, w, start, ndim):
     return y.astype(cdt), w.astype(cdt), start, out_dt
 
 
-def pav(y, w, start=None):
+def pav(y, w, start=None, *, with_weights=False):
     """Weighted L2 isotonic (non-decreasing) regression by pool-adjacent-violators.
 
     Solves ``min_x sum_i w_i (x_i - y_i)^2`` subject to ``x`` non-decreasing
@@ -453,13 +465,17 @@ def pav(y, w, start=None):
       start: optional bool ``[n]``.  ``start[i]`` True forbids pooling element
         ``i`` with element ``i - 1`` (a barrier: the regression is then done
         independently on each segment).  ``start[0]`` is ignored.
+      with_weights: also return each element's pool weight (what a derivative
+        rule divides by; the kernel has it, a segment sum would cost a scatter).
 
     Returns:
       ``(solution, block_id)``: ``solution`` ``[n]`` with ``y``'s dtype;
       ``block_id`` int32 ``[n]``, non-decreasing, 0 at element 0, incremented
       by 1 at the first element of each pool, so
       ``jax.ops.segment_sum(v, block_id, num_segments=n, indices_are_sorted=True)``
-      sums over pools.
+      sums over pools.  With ``with_weights``, a third array ``[n]``: the
+      pool's total weight ``sum_{j in pool(i)} w_j`` at every element i (in
+      the compute dtype, summed in the kernel's order).
 
     Pools are maximal: adjacent blocks merge when ``mean(left) >= mean(right)``
     (tested cross-multiplied, without division), so block means are strictly
@@ -472,16 +488,20 @@ def pav(y, w, start=None):
     """
     y, w, start, out_dt = _prepare(y, w, start, 1)
     if y.shape[0] == 0:
-        return y.astype(out_dt), jnp.zeros(0, _I32)
-    sol, bid = _pav_jit(y, w, start)
-    return sol.astype(out_dt), bid
+        out = (y.astype(out_dt), jnp.zeros(0, _I32), w)
+    else:
+        out = _pav_jit(y, w, start, bool(with_weights))
+    out = (out[0].astype(out_dt),) + tuple(out[1:])
+    return out if with_weights else out[:2]
 
 
-@jax.jit
-def _pav_jit(y, w, start):
+@functools.partial(jax.jit, static_argnums=3)
+def _pav_jit(y, w, start, with_weights):
     # One compiled program per shape also for eager calls (un-jitted, the
     # loops and the ops around them would be dispatched one by one).
-    return _core(y, w) if start is None else _core_barriers(y, w, start)
+    if start is None:
+        return _core(False, with_weights)(y, w)
+    return _core(True, with_weights)(y, w, start)
 
 
 def pav_batched(y, w, start=None, method="auto"):

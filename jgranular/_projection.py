@@ -44,8 +44,11 @@ def block_mean(y, w, ids):
     return ref + (_segment_sum(w * (y - ref), ids) / W)[ids]
 
 
-def _pav_accurate(y, w, start):
+def _pav_accurate(y, w, start, with_weights=False):
     """``_pav.pav``; below float64, each pool's mean corrected by an accurate sum.
+
+    Returns ``(S, ids)``, and with ``with_weights`` each element's pool weight ``W`` too (the
+    kernel's, or the accurate sum below float64).
 
     The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
     once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
@@ -62,10 +65,10 @@ def _pav_accurate(y, w, start):
     equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4 uncorrected
     (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
     """
-    S, ids = _pav.pav(y, w, start)
+    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights)
     n = y.shape[-1]
     if jnp.finfo(S.dtype).bits >= 64:
-        return S, ids
+        return (S, ids, *W)
     first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
     last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
 
@@ -81,10 +84,12 @@ def _pav_accurate(y, w, start):
         live = jnp.arange(n) <= ids[-1]
         per_pool = jnp.zeros((n,), S.dtype).at[ids].set(mean)
         pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
-        m2, ids2 = _pav.pav(per_pool, jnp.where(live, sw, jnp.zeros_like(sw)), pool_start)
-        return m2[ids], ids2[ids]
+        m2, ids2, W2 = _pav.pav(per_pool, jnp.where(live, sw, jnp.zeros_like(sw)), pool_start,
+                                with_weights=True)
+        return m2[ids], ids2[ids], W2[ids]
 
-    return lax.cond(inverted, remerge, lambda _: (mean, ids), None)
+    out = lax.cond(inverted, remerge, lambda _: (mean, ids, sw[ids]), None)
+    return out if with_weights else out[:2]
 
 
 @jax.custom_jvp
@@ -94,12 +99,13 @@ def _isotonic_with_pools(y, w, start):
 
 @_isotonic_with_pools.defjvp
 def _isotonic_jvp(primals, tangents):
+    # dS = block average of w·dy + dw·(y − S): one segment sum, divided by the pool weight W
+    # that the kernel returns (reverse mode, its transpose: one scatter and one gather)
     y, w, start = primals
     dy, dw, _ = tangents
-    S, ids = _pav_accurate(y, w, start)
-    W = _segment_sum(w, ids)
+    S, ids, W = _pav_accurate(y, w, start, with_weights=True)
     W = jnp.where(W > 0, W, jnp.ones_like(W))
-    dS = (_segment_sum(w * dy + dw * (y - S), ids) / W)[ids]
+    dS = _segment_sum(w * dy + dw * (y - S), ids)[ids] / W
     return (S, ids), (dS, np.zeros(ids.shape, dtype=jax.dtypes.float0))
 
 

@@ -417,6 +417,7 @@ def test_no_whole_array_copies_and_one_kernel_per_loop_nest():
     cases = {
         "single": _hlo(pav, y, w),
         "single_barriers": _hlo(pav, y, w, s),
+        "single_weights": _hlo(lambda a, b, c: pav(a, b, c, with_weights=True), y, w, s),
         "serial_rows": _hlo(lambda a, b, c: pav_batched(a, b, c, method="serial"), Y, W, S),
         "lockstep": _hlo(lambda a, b, c: pav_batched(a, b, c, method="lockstep"), Y, W, S),
     }
@@ -425,9 +426,62 @@ def test_no_whole_array_copies_and_one_kernel_per_loop_nest():
     # The serial loop nests must each compile to a single kernel: XLA:CPU
     # tags them xla_cpu_small_call, and no while op is left in the entry
     # computation.  (Skipped if this XLA has no such pass.)
-    for name in ["single", "single_barriers", "serial_rows"]:
+    for name in ["single", "single_barriers", "single_weights", "serial_rows"]:
         txt = cases[name]
         if "xla_cpu_small_call" not in txt:
             pytest.skip("this XLA:CPU does not hoist small while loops")
         entry = txt[txt.index("\nENTRY"):]
         assert " while(" not in entry, f"{name}: a PAV loop runs op by op (byte budget exceeded)"
+
+
+def _fill_buffers(txt):
+    """Number of float arrays carried by each hoisted loop nest in the entry computation."""
+    entry = txt[txt.index("\nENTRY"):]
+    return [len(re.findall(r"f(?:32|64)\[\d", line.split(" call(")[0]))
+            for line in entry.splitlines()
+            if " call(" in line and "xla_cpu_small_call" in line]
+
+
+@pytest.mark.parametrize("barriers", [False, True])
+def test_with_weights_is_the_pool_weight(barriers):
+    rng = np.random.default_rng(11)
+    n, B = 300, 4
+    Y = np.cumsum(rng.normal(size=(B, n)), axis=1) * 0.05 + rng.normal(size=(B, n))
+    W = rng.uniform(0.5, 2.0, (B, n))
+    S = rng.uniform(size=(B, n)) < 0.05 if barriers else None
+
+    def reference(sol, bid, w):
+        return np.asarray(jax.ops.segment_sum(w, bid, num_segments=n))[np.asarray(bid)]
+
+    for r in range(B):
+        start = None if S is None else jnp.asarray(S[r])
+        sol, bid, wsum = pav(jnp.asarray(Y[r]), jnp.asarray(W[r]), start, with_weights=True)
+        sol2, bid2 = pav(jnp.asarray(Y[r]), jnp.asarray(W[r]), start)
+        np.testing.assert_array_equal(sol, sol2)  # the flag changes nothing else
+        np.testing.assert_array_equal(bid, bid2)
+        np.testing.assert_allclose(wsum, reference(sol, bid, W[r]), rtol=1e-13)
+    # batched: the serial-rows kernel (vmap on CPU) and the lockstep kernel
+    start = None if S is None else jnp.asarray(S)
+    args = (jnp.asarray(Y), jnp.asarray(W)) + (() if S is None else (start,))
+    out = jax.vmap(lambda *a: pav(*a, with_weights=True))(*args)
+    lock = jax.jit(lambda *a: pav_batched(*a, method="lockstep"))  # same contract, no weights
+    from jgranular._pav import _batched_fn
+    lock_w = _batched_fn("lockstep", barriers, True)(*args)
+    for r in range(B):
+        ref = reference(out[0][r], out[1][r], W[r])
+        np.testing.assert_allclose(out[2][r], ref, rtol=1e-13)
+        np.testing.assert_allclose(lock_w[2][r], ref, rtol=1e-13)
+        np.testing.assert_array_equal(lock_w[1][r], lock(*args)[1][r])
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU codegen property")
+def test_pool_weights_cost_nothing_when_not_asked():
+    # without with_weights the fill loop carries sol and nothing else of float type beside w:
+    # the weights buffer is not in the loop (XLA would not remove a dead one by itself)
+    n = 263
+    y, w = jnp.zeros(n), jnp.ones(n)
+    plain = _fill_buffers(_hlo(lambda a, b: pav(a, b), y, w))
+    weights = _fill_buffers(_hlo(lambda a, b: pav(a, b, with_weights=True), y, w))
+    if not plain:
+        pytest.skip("this XLA:CPU does not hoist small while loops")
+    assert sum(weights) == sum(plain) + 1, (plain, weights)
