@@ -37,6 +37,7 @@ import jgranular as jg  # noqa: E402
 from jgranular import _pav  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REPS_IN = 20  # calls per program in the in-program timings
 
 
 def timeit(fn, *args, repeat=7, min_time=0.05):
@@ -150,6 +151,14 @@ def main(argv=None):
     jg_fwd = jax.jit(jg.isotonic_regression)
     jg_vjp = jax.jit(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
     host = jax.jit(lambda y, w: _pav.pav_scipy(y, w)[0])
+
+    def repeated(f):
+        def run(y, w):
+            return lax.fori_loop(0, REPS_IN, lambda i, r: f(y + 1e-12 * r[0], w), f(y, w))
+        return jax.jit(run)
+
+    fwd_in = repeated(jg.isotonic_regression)
+    vjp_in = repeated(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
     naive = jax.jit(naive_while_pav)
     naive1 = jax.jit(naive_single_loop_pav)
     jx_fwd = jax.jit(isotonic_l2_pav)
@@ -189,7 +198,17 @@ def main(argv=None):
             print(f"{n:7d} {name:32s} {t * 1e6:10.1f} {t / n * 1e9:8.1f} {t / t_sc:7.2f}")
         fwd = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular forward"))
         vjp = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular VJP"))
-        print(f"{'':7s} VJP / forward = {vjp['seconds'] / fwd['seconds']:.2f}")
+        # the same two inside one program (R calls in a fori_loop, each on data that depends on
+        # the last result): no per-call dispatch, which is how a simulation or a fit runs them
+        t_f_in = timeit(fwd_in, yj, wj) / REPS_IN
+        t_v_in = timeit(vjp_in, yj, wj) / REPS_IN
+        for name, t in (("jgranular forward, in-program", t_f_in),
+                        ("jgranular VJP, in-program", t_v_in)):
+            rows.append({"kind": "forward", "n": n, "method": name, "seconds": t,
+                         "ratio_to_scipy": t / t_sc})
+            print(f"{n:7d} {name:32s} {t * 1e6:10.1f} {t / n * 1e9:8.1f} {t / t_sc:7.2f}")
+        print(f"{'':7s} VJP / forward = {vjp['seconds'] / fwd['seconds']:.2f} per call, "
+              f"{t_v_in / t_f_in:.2f} in-program")
 
     print("\nvmapped, N = 1000, ms per batch; ratio = time / loop over scipy")
     n = 1000
