@@ -282,8 +282,9 @@ def _fit_starts(theta0s, data, *, spec, method, maxiter, xtol, start_batch):
 
 @partial(jax.jit, static_argnames=("spec",))
 def _losses(thetas, data, *, spec):
-    """Loss at each θ [B, p] → [B], one simulation after another (see ``loss_landscape``)."""
-    return lax.map(lambda th: jnp.sum(jnp.square(_residuals(th, spec, data))), thetas)
+    """Loss at each θ [B, p] → [B], 16 simulations at a time (see ``loss_landscape``)."""
+    return lax.map(lambda th: jnp.sum(jnp.square(_residuals(th, spec, data))), thetas,
+                   batch_size=min(16, thetas.shape[0]))
 
 
 # --------------------------------------------------------------------------- statistics
@@ -477,10 +478,9 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
         factor in [1/start_spread, start_spread].
       seed: seed of the random starts.
       start_batch: starts run ``start_batch`` at a time under ``vmap`` (``lax.map``'s
-        ``batch_size``); None: all at once. The default 1 runs them one after another: under
-        ``vmap`` the current ``while_loop`` PAV masks its whole state every iteration, and
-        4 starts took 15 s instead of 1 s (N = 200, Levenberg–Marquardt). Raise it once a
-        batched PAV kernel lands.
+        ``batch_size``); None: all at once. The default 1 runs them one after another: a
+        batch iterates until its slowest start stops, and 4 starts took 0.59 s batched
+        against 0.36 s one by one (N = 200, Levenberg–Marquardt, ``benchmarks/bench_fit.py``).
       maxiter: most solver steps per start; None: 50 (Gauss–Newton, Levenberg–Marquardt),
         100 (L-BFGS), 500 (Adam, or any method object).
       xtol: stop when no θ coordinate of the proposed step exceeds it.
@@ -587,8 +587,8 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
     """The fit's loss (mean squared residual) on a grid of (α, t*), for landscape plots.
 
     The other leaves of ``force`` (``x_switch``) and the scene are held fixed. The grid
-    points are simulated one after another (``lax.map``: with the current PAV kernel that is
-    faster than ``vmap``).
+    points are simulated 16 at a time (``lax.map`` over ``vmap``-ed batches: a batch of
+    fixed-length simulations costs 0.56–0.71× as many single runs, ``bench_simulation.py``).
 
     Args:
       scene: the initial state.

@@ -227,6 +227,9 @@ def test_loss_landscape(scene, clean):
     L = jg.loss_landscape(scene, jg.SwitchingForce(*TRUTH), T_OBS, clean, alphas, t_stars)
     assert L.shape == (3, 4) and np.all(np.isfinite(L))
     assert np.unravel_index(np.argmin(L), L.shape) == (1, 1) and L[1, 1] < 1e-20
+    # a point off the minimum, against its own simulation (the grid is simulated in batches)
+    tr = jg.simulate(scene, jg.SwitchingForce(0.3, 1.3), T_OBS[-1], 0.01, save_at=T_OBS)
+    np.testing.assert_allclose(L[0, 2], np.mean((np.asarray(tr.X[1:]) - clean) ** 2), rtol=1e-9)
     res = _fit(scene, clean)
     assert float(res.loss) < 1e-20  # noise-free data: the fit lands on the truth
     with pytest.raises(ValueError, match="alphas"):
