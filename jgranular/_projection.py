@@ -5,9 +5,11 @@ Derivative rule
 Inside a pool B the solution is the weighted mean of the data, so the Jacobian is block
 averaging: ``∂S_i/∂y_j = w_j / w(B)`` and ``∂S_i/∂w_j = (y_j − S_B) / w(B)`` for i, j ∈ B.
 The rule is written once, as a ``jax.custom_jvp`` whose tangent map is linear and built from
-segment sums over the pools (O(N), nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's
-transpose of that linear map — again two segment sums and a gather — so forward mode (``jvp``,
-``jacfwd``, needed by Gauss-Newton fitting) and reverse mode both work and cost the same.
+a segment sum over the pools, divided by each pool's weight, which the kernel returns (O(N),
+nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's transpose of that linear map — one
+segment sum and a gather again — so forward mode (``jvp``, ``jacfwd``, needed by Gauss-Newton
+fitting) and reverse mode both work and cost the same (measured inside one program: a VJP
+costs 1.15–1.2 forwards, ``benchmarks/bench_projection.py``).
 A ``jax.custom_vjp`` would have blocked forward mode altogether, which is why we do not use one.
 The pools themselves are integer data and carry no derivative (the usual a.e. derivative of
 a piecewise-linear map).
@@ -125,7 +127,8 @@ def isotonic_regression(y, weights=None):
 
     Solves ``min_S Σ_i w_i (S_i − y_i)²`` subject to ``S_0 ≤ S_1 ≤ … ≤ S_{n−1}`` exactly, in O(n),
     in pure JAX: it jit-compiles, runs inside ``lax.scan``, and ``vmap`` routes to a batched
-    lockstep kernel. The output dtype follows ``y``.
+    kernel (on CPU one serial pass over the concatenated rows, elsewhere all rows in lockstep;
+    ``jgranular._pav``). The output dtype follows ``y``.
 
     Autodiff: forward and reverse mode both work. The derivative rule is a ``jax.custom_jvp``
     (block averaging over the pools, segment sums, O(n)); reverse mode is its transpose.

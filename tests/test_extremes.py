@@ -212,9 +212,9 @@ SA = (0.3, 0.63, 0.65, 1.0, 1.5, 2.0, 2.5, 3.0)
 class Case:
     """One row of the matrix. ``tol``: relative tolerances (X, U, Γ) on the scales above;
     by default (128 + K + n)·eps for X (K steps: S gathers one rounding per step; a pool's
-    mean is a running update over up to n terms in the float64 kernel), (64 + n)·eps for U
-    (a pool average, the same running update), (64 + n)·eps for Γ (a sum of up to n terms, in
-    the simulation and in the reference).
+    mean is a running sum over up to n terms in the float64 kernel, divided once),
+    (64 + n)·eps for U (a pool average, the same running sum), (64 + n)·eps for Γ (a sum of
+    up to n terms, in the simulation and in the reference).
 
     ``bound``: optional absolute bound on the X error that the case states instead (for the
     cases where the scheme is exact except for a known, computed amount).
