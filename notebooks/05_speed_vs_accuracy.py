@@ -230,7 +230,7 @@ plt.show()
 #
 # The equal blocks move rigidly, so their particle positions are exact whatever N; the error
 # is set by dt and the quadrature alone, while the cost of a step grows with N (the projection
-# is O(N)) once N is large enough to outweigh the fixed cost of a step (tens of µs). N is the
+# is O(N)) once N is large enough to outweigh the fixed cost of a step (a few µs). N is the
 # knob for *spatial* resolution, which this scene does not need: in notebook 02 the positions
 # converge like N⁻², and γ and the congested-zone edge like N⁻¹.
 
@@ -277,8 +277,9 @@ else:
 # cannot predict.
 #
 # **dtype: float32 when 1e-5 is enough.** float32 stalls at about 1e-5 on positions of order
-# 1 (round-off accumulated over the steps). It halves memory; whether it is also faster is,
-# on this shared CPU, mostly within the timing noise.
+# 1 (round-off accumulated over the steps). It halves memory, but on a CPU it is not faster:
+# the projection is a scalar loop, and float32 adds an accurate re-summation of each pool's
+# mean (measured 1.6–2.4× the float64 time, `benchmarks/results/speed_accuracy.md`).
 # float64 needs `jax.config.update("jax_enable_x64", True)` in your program — the library
 # follows the dtype of the scene you give it.
 #
