@@ -8,8 +8,10 @@ under vmap vs a Python loop over scipy vs vmap of the naive while loop (timed
 on all rows: batching its data-dependent loop masks the whole batch every iteration), vs
 the lockstep batched kernel (``pav_batched(method="lockstep")``, the default off CPU). The
 optional host backend (``pav_scipy``, scipy through ``pure_callback``) is timed beside the
-native kernel. All ratios are to scipy, measured in this run. float64 (this script enables
-x64).
+native kernel. The per-call forward and VJP are timed again in a child process with
+``jax_cpu_enable_async_dispatch=False`` (XLA:CPU runs programs it deems expensive on worker
+threads, openxla/xla#15740; the flag must be set before the backend starts). All ratios are
+to scipy, measured in this run. float64 (this script enables x64).
 
     python benchmarks/bench_projection.py [--quick]    # or: jgranular bench projection
 """
@@ -21,6 +23,8 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -28,6 +32,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)  # a benchmark script is user code: float64 on purpose
+_SYNC_CHILD = "JGRANULAR_BENCH_SYNC_CHILD"
+if os.environ.get(_SYNC_CHILD):  # before the CPU backend starts
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
@@ -54,6 +61,26 @@ def timeit(fn, *args, repeat=7, min_time=0.05):
                 break
         samples.append((time.perf_counter() - start) / k)
     return statistics.median(samples)
+
+
+def timeit_interleaved(fns, rounds=9, min_time=0.03):
+    """Median seconds per call of each thunk in ``fns`` ({name: fn()}), sampled in rounds
+    that visit every thunk in turn (rotating the order), so that the shared machine's load
+    drifts over all of them alike and their ratios are paired."""
+    names = list(fns)
+    for f in fns.values():
+        jax.block_until_ready(f())
+    samples = {k: [] for k in names}
+    for r in range(rounds):
+        for k in names[r % len(names):] + names[:r % len(names)]:
+            f, c, start = fns[k], 0, time.perf_counter()
+            while True:
+                jax.block_until_ready(f())
+                c += 1
+                if time.perf_counter() - start >= min_time:
+                    break
+            samples[k].append((time.perf_counter() - start) / c)
+    return {k: statistics.median(v) for k, v in samples.items()}
 
 
 def numpy_pav(y, w):
@@ -136,10 +163,37 @@ def data(n, rng):
     return y, rng.uniform(0.5, 2.0, n)
 
 
+def per_call_fwd_vjp(sizes):
+    """Seconds per call of scipy, jgranular's forward and its VJP at each N (interleaved)."""
+    rng = np.random.default_rng(0)
+    fwd = jax.jit(jg.isotonic_regression)
+    vjp = jax.jit(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
+    out = {}
+    for n in sizes:
+        y, w = data(n, rng)
+        yj, wj = jnp.asarray(y), jnp.asarray(w)
+        t = timeit_interleaved({"scipy": lambda: scipy_iso(y, weights=w).x,
+                                "fwd": lambda: fwd(yj, wj), "vjp": lambda: vjp(yj, wj)})
+        out[n] = (t["scipy"], t["fwd"], t["vjp"])
+    return out
+
+
+def sync_dispatch_timings(sizes):
+    """``per_call_fwd_vjp`` in a child process with synchronous CPU dispatch."""
+    env = dict(os.environ, **{_SYNC_CHILD: "1"})
+    res = subprocess.run([sys.executable, __file__, "--sizes", ",".join(map(str, sizes))],
+                         env=env, capture_output=True, text=True, check=True)
+    return {int(k): v for k, v in json.loads(res.stdout.strip().splitlines()[-1]).items()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the synchronous-dispatch child
     args = ap.parse_args(argv)
+    if os.environ.get(_SYNC_CHILD):
+        print(json.dumps(per_call_fwd_vjp([int(n) for n in args.sizes.split(",")])))
+        return
     sizes = [1000, 10000] if args.quick else [1000, 10000, 100000]
     batches = [64] if args.quick else [64, 1024]
     rng = np.random.default_rng(0)
@@ -174,14 +228,23 @@ def main(argv=None):
         ref = scipy_iso(y, weights=w).x
         for f in (jg_fwd, naive, naive1):
             assert np.allclose(np.asarray(f(yj, wj)), ref, atol=1e-10)
-        t_sc = timeit(lambda: scipy_iso(y, weights=w).x)
-        cands = [("scipy isotonic_regression (C++)", t_sc),
-                 ("jgranular forward (jit)", timeit(jg_fwd, yj, wj)),
-                 ("jgranular VJP (grad, jit)", timeit(jg_vjp, yj, wj)),
-                 ("host backend pav_scipy (pure_callback)", timeit(host, yj, wj)),
-                 ("sklearn isotonic_regression", timeit(lambda: sk_iso(y, sample_weight=w))),
-                 ("naive lax.while_loop PAV (jit)", timeit(naive, yj, wj)),
-                 ("naive single-loop PAV (jit)", timeit(naive1, yj, wj))]
+        # the fast methods in interleaved rounds; "in-program": the same forward and VJP
+        # R times inside one program (a fori_loop, each call on data that depends on the last
+        # result), no per-call dispatch, which is how a simulation or a fit runs them
+        fast = timeit_interleaved({
+            "scipy isotonic_regression (C++)": lambda: scipy_iso(y, weights=w).x,
+            "jgranular forward (jit)": lambda: jg_fwd(yj, wj),
+            "jgranular VJP (grad, jit)": lambda: jg_vjp(yj, wj),
+            "jgranular forward, in-program": lambda: fwd_in(yj, wj),
+            "jgranular VJP, in-program": lambda: vjp_in(yj, wj),
+            "host backend pav_scipy (pure_callback)": lambda: host(yj, wj),
+            "sklearn isotonic_regression": lambda: sk_iso(y, sample_weight=w),
+            "naive lax.while_loop PAV (jit)": lambda: naive(yj, wj),
+            "naive single-loop PAV (jit)": lambda: naive1(yj, wj)})
+        for k in ("jgranular forward, in-program", "jgranular VJP, in-program"):
+            fast[k] /= REPS_IN
+        t_sc = fast["scipy isotonic_regression (C++)"]
+        cands = list(fast.items())
         # jaxopt's PAV runs in Python without numba (its numba path fails on current JAX):
         # seconds per call from N = 1e4, so it is timed once and capped
         if n <= 10000:
@@ -196,19 +259,19 @@ def main(argv=None):
             rows.append({"kind": "forward", "n": n, "method": name, "seconds": t,
                          "ratio_to_scipy": t / t_sc})
             print(f"{n:7d} {name:32s} {t * 1e6:10.1f} {t / n * 1e9:8.1f} {t / t_sc:7.2f}")
-        fwd = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular forward"))
-        vjp = next(r for r in rows if r["n"] == n and r["method"].startswith("jgranular VJP"))
-        # the same two inside one program (R calls in a fori_loop, each on data that depends on
-        # the last result): no per-call dispatch, which is how a simulation or a fit runs them
-        t_f_in = timeit(fwd_in, yj, wj) / REPS_IN
-        t_v_in = timeit(vjp_in, yj, wj) / REPS_IN
-        for name, t in (("jgranular forward, in-program", t_f_in),
-                        ("jgranular VJP, in-program", t_v_in)):
+        per_call = fast["jgranular VJP (grad, jit)"] / fast["jgranular forward (jit)"]
+        in_prog = fast["jgranular VJP, in-program"] / fast["jgranular forward, in-program"]
+        print(f"{'':7s} VJP / forward = {per_call:.2f} per call, {in_prog:.2f} in-program")
+
+    print("\nforward and VJP per call with synchronous CPU dispatch (child process)")
+    for n, (t_sc, t_f, t_v) in sync_dispatch_timings(sizes).items():
+        # ratios to the child's own scipy timing (interleaved with these two)
+        for name, t in (("jgranular forward, sync dispatch", t_f),
+                        ("jgranular VJP, sync dispatch", t_v)):
             rows.append({"kind": "forward", "n": n, "method": name, "seconds": t,
                          "ratio_to_scipy": t / t_sc})
             print(f"{n:7d} {name:32s} {t * 1e6:10.1f} {t / n * 1e9:8.1f} {t / t_sc:7.2f}")
-        print(f"{'':7s} VJP / forward = {vjp['seconds'] / fwd['seconds']:.2f} per call, "
-              f"{t_v_in / t_f_in:.2f} in-program")
+        print(f"{'':7s} VJP / forward = {t_v / t_f:.2f} (sync dispatch)")
 
     print("\nvmapped, N = 1000, ms per batch; ratio = time / loop over scipy")
     n = 1000
@@ -219,11 +282,12 @@ def main(argv=None):
     for B in batches:
         Y = np.stack([data(n, rng)[0] for _ in range(B)])
         W = rng.uniform(0.5, 2.0, (B, n))
-        t_loop = timeit(lambda: [scipy_iso(Y[i], weights=W[i]).x for i in range(B)], repeat=5)
-        t_jg = timeit(jg_vmap, jnp.asarray(Y), jnp.asarray(W), repeat=5)
         Yj, Wj = jnp.asarray(Y), jnp.asarray(W)
         assert np.allclose(np.asarray(jg_vmap(Yj, Wj)[-1]), scipy_iso(Y[-1], weights=W[-1]).x)
-        t_lock = timeit(lock, Yj, Wj, repeat=5)
+        t = timeit_interleaved({
+            "loop": lambda: [scipy_iso(Y[i], weights=W[i]).x for i in range(B)],
+            "jg": lambda: jg_vmap(Yj, Wj), "lock": lambda: lock(Yj, Wj)}, rounds=7)
+        t_loop, t_jg, t_lock = t["loop"], t["jg"], t["lock"]
         # seconds per call at B = 1024: one sample of one call
         few = dict(repeat=3 if B <= 64 else 1, min_time=0.05 if B <= 64 else 0)
         t_naive = timeit(naive_vmap, Yj, Wj, **few)
