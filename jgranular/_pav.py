@@ -565,7 +565,8 @@ def pav_scipy(y, w, start=None):
     """Same contract as ``pav``, computed on the host by ``scipy.optimize.isotonic_regression``.
 
     Optional backend (``jax.pure_callback``; needs scipy; the callback costs
-    ~0.1 ms per call and forces a device-host round trip).  Segments are solved
+    ~0.3 ms per call on a 2-core CPU, ``benchmarks/bench_projection.py``, and
+    forces a device-host round trip).  Segments are solved
     one scipy call each.  Under ``vmap`` the callback receives the whole batch
     at once (``vmap_method="broadcast_all"``).
     """
