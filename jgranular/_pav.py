@@ -382,14 +382,17 @@ def _batched_fn(method, barriers, with_weights=False):
     """
     impl = _batched_auto if method == "auto" else _METHODS[method]
 
-    def fn(*args):
+    def raw(*args):
         y, w = args[:2]
         return impl(y, w, args[2] if barriers else None, with_weights)
 
-    fn = jax.custom_batching.custom_vmap(fn)
+    fn = jax.custom_batching.custom_vmap(raw)
 
     @fn.def_vmap
     def rule(axis_size, in_batched, *args):
+        if not any(in_batched):  # a vmap that batches only something else (e.g. tangents)
+            out = raw(*args)
+            return out, (False,) * len(out)
         # arguments are [A, B, n] (batched) or [B, n] (broadcast here)
         B, n = next(a.shape[1:] for a, b in zip(args, in_batched, strict=True) if b)
         shape = (axis_size, B, n)
@@ -405,15 +408,18 @@ def _batched_fn(method, barriers, with_weights=False):
 def _core(barriers, with_weights):
     """custom_vmap'd single-system kernel: ``fn(y, w)`` or ``fn(y, w, start)``."""
 
-    def fn(*args):
+    def raw(*args):
         return _serial_single(args[0], args[1], args[2] if barriers else None, with_weights)
 
-    fn = jax.custom_batching.custom_vmap(fn)
+    fn = jax.custom_batching.custom_vmap(raw)
 
     @fn.def_vmap
     def rule(axis_size, in_batched, *args):
         # vmap of the single-system kernel: broadcast what is not batched, then
         # one call of the batched kernel on [axis_size, n] arrays.
+        if not any(in_batched):
+            out = raw(*args)
+            return out, (False,) * len(out)
         shape = (axis_size, args[0].shape[-1])
         args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
         out = _batched_fn("auto", barriers, with_weights)(*args)

@@ -11,6 +11,10 @@ segment sum and a gather again — so forward mode (``jvp``, ``jacfwd``, needed 
 fitting) and reverse mode both work and cost the same (measured inside one program: a VJP
 costs 1.15–1.2 forwards, ``benchmarks/bench_projection.py``).
 A ``jax.custom_vjp`` would have blocked forward mode altogether, which is why we do not use one.
+Second order: forward over reverse (``jax.hessian``) and forward over forward work (the rule's
+own arithmetic, kernel included, is differentiated in forward mode; tested against JᵀJ and
+finite differences); reverse over reverse does not, the kernel's ``while_loop`` having no
+transpose.
 The pools themselves are integer data and carry no derivative (the usual a.e. derivative of
 a piecewise-linear map).
 """

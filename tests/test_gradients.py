@@ -235,3 +235,45 @@ def test_dtypes(dtype, tol):
     sigma = np.where(np.asarray(scene.X0) < 0, 1.0, -1.0)
     np.testing.assert_allclose(np.asarray(dX, np.float64), sigma,
                                atol=1e3 * float(jnp.finfo(dtype).eps))
+
+
+# --------------------------------------------------------------------------- second order
+
+
+def test_hessian_of_the_projection_forward_over_reverse():
+    """S is piecewise linear, so the Hessian of ½|S|² is JᵀJ (J the block-average Jacobian);
+    jax.hessian (forward over reverse) and jacfwd∘jacfwd reach it through the derivative rule,
+    and under vmap (the custom_vmap rules see calls where only tangents are batched)."""
+    rng = np.random.default_rng(4)
+    y = jnp.asarray(rng.normal(size=15))
+    w = jnp.asarray(rng.uniform(0.5, 2.0, 15))
+
+    def loss(y, w):
+        return 0.5 * jnp.sum(jg.isotonic_regression(y, w) ** 2)
+
+    J = jax.jacfwd(lambda y: jg.isotonic_regression(y, w))(y)
+    assert np.linalg.matrix_rank(np.asarray(J)) < 15  # some pools, or the test is vacuous
+    np.testing.assert_allclose(jax.hessian(loss)(y, w), J.T @ J, atol=1e-14)
+    np.testing.assert_allclose(jax.jacfwd(jax.jacfwd(loss))(y, w), J.T @ J, atol=1e-14)
+    Y = jnp.stack([y, -y])
+    H = jax.vmap(jax.hessian(loss), (0, None))(Y, w)
+    np.testing.assert_allclose(H[0], J.T @ J, atol=1e-14)
+    # second derivative in the weights, against central differences of the gradient
+    g = jax.grad(loss, argnums=1)
+    eps = 1e-6
+    fd = np.stack([(g(y, w + eps * e) - g(y, w - eps * e)) / (2 * eps) for e in np.eye(15)], 1)
+    np.testing.assert_allclose(jax.jacfwd(g, argnums=1)(y, w), fd, atol=1e-8)
+
+
+def test_second_derivative_of_a_simulation_in_alpha():
+    scene = jg.two_blocks(20)
+
+    def loss(a):
+        tr = jg.simulate(scene, jg.SwitchingForce(a, 1.0), 3.0, 0.05, save_at=[2.5, 3.0],
+                         outputs=("X",))
+        return jnp.sum(tr.X[1:] ** 2)
+
+    d2 = float(jax.jacfwd(jax.grad(loss))(0.45))
+    eps = 1e-5
+    fd = float((jax.grad(loss)(0.45 + eps) - jax.grad(loss)(0.45 - eps)) / (2 * eps))
+    assert abs(d2) > 1.0 and d2 == pytest.approx(fd, rel=1e-6)
