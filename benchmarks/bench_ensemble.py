@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -62,8 +61,10 @@ def main(argv=None):
     sizes = [16] if args.quick else [16, 64, 256]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     rows = []
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-          "two equal blocks, N = 200, 300 steps, float64")
+    from _common import describe, machine_info  # jax in this process: the workers set XLA_FLAGS
+
+    info = machine_info()
+    print(f"{describe(info)}; two equal blocks, N = 200, 300 steps, float64")
     print(f"{'B':>5s} {'vmap 1 dev s':>13s} {'shard 2 dev s':>14s} {'speed-up':>9s} "
           f"{'members/s (2 dev)':>18s}")
     for B in sizes:
@@ -76,8 +77,7 @@ def main(argv=None):
         print(f"{B:5d} {one:13.3f} {two:14.3f} {one / two:9.2f} {B / two:18.1f}")
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / ("ensemble_quick.json" if args.quick else "ensemble.json")
-    path.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
-                                "cores": os.cpu_count(), "rows": rows}, indent=2))
+    path.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
     print(f"wrote {path}")
 
 

@@ -10,14 +10,13 @@ starts on a grid, and the model error of an off-grid t*.
 
     python benchmarks/bench_fit.py [--quick]
 
-writes benchmarks/results/fit.json (fit.quick.json with --quick). The machine is shared:
+writes benchmarks/results/fit.json (fit_quick.json with --quick). The machine is shared:
 the load average is recorded with the numbers.
 """
 
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import machine_info  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular._cli import atomic_write  # noqa: E402
@@ -187,7 +187,7 @@ def main(argv=None):
     n = 50 if args.quick else 200
     methods = (("levenberg-marquardt", "gauss-newton") if args.quick else jg.inverse.METHODS)
 
-    load0 = os.getloadavg()
+    info = machine_info()
     scene = jg.two_blocks(n)
     t_obs = np.linspace(0.1, 3.0, 30)
     X = np.asarray(jg.simulate(scene, jg.SwitchingForce(*TRUTH.values()), 3.0, 0.01,
@@ -210,10 +210,9 @@ def main(argv=None):
                  "truth": TRUTH, "noise_seed": 0},
         "methods": rows, "costs": costs, "multistart": multistart, "basin": basin,
         "model_error": model,
-        "env": {"jax": jax.__version__, "cpus": os.cpu_count(), "platform": platform.platform(),
-                "loadavg_start": load0, "loadavg_end": os.getloadavg()},
+        "machine": info | {"load_avg_1min_at_end": os.getloadavg()[0]},
     }
-    out = Path(__file__).parent / "results" / ("fit.quick.json" if args.quick else "fit.json")
+    out = Path(__file__).parent / "results" / ("fit_quick.json" if args.quick else "fit.json")
     atomic_write(out, lambda fh: fh.write(json.dumps(result, indent=2).encode()))
     print(f"wrote {out}")
 

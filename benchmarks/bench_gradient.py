@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -23,6 +21,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # a benchmark script is user code: float64 on purpose
 import jax.numpy as jnp  # noqa: E402
+from _common import describe, machine_info  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
@@ -51,8 +50,8 @@ def main(argv=None):
     T = 3.0
     save = [1.0, 2.5, 3.0]
     rows = []
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}, float64, N = {args.n}")
+    info = machine_info()
+    print(f"{describe(info)}, float64, N = {args.n}")
     print(f"{'steps':>7s} {'ckpt':>5s} {'grad temp MiB':>14s} {'fwd ms':>9s} {'grad ms':>9s} "
           f"{'grad/fwd':>9s}")
     for K in steps:
@@ -81,9 +80,7 @@ def main(argv=None):
             print(f"{K:7d} {str(bool(ckpt)):>5s} {temp:14.2f} {fw} {gr} {ratio}")
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / ("gradient_quick.json" if args.quick else "gradient.json")
-    out.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
-                               "cores": os.cpu_count(), "jax": jax.__version__, "rows": rows},
-                              indent=2))
+    out.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
     print(f"wrote {out}")
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -37,6 +36,7 @@ if os.environ.get(_SYNC_CHILD):  # before the CPU backend starts
     jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import describe, machine_info  # noqa: E402
 from jax import lax  # noqa: E402
 from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
 
@@ -217,8 +217,8 @@ def main(argv=None):
     naive1 = jax.jit(naive_single_loop_pav)
     jx_fwd = jax.jit(isotonic_l2_pav)
     jx_grad = jax.jit(jax.grad(lambda y: jnp.vdot(isotonic_l2_pav(y), y)))
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"jax {jax.__version__}, float64")
+    info = machine_info()
+    print(describe(info) + ", float64")
     rows = []
     print("\nforward (and VJP), µs per call; ratio = time / scipy")
     print(f"{'N':>7s} {'method':32s} {'µs':>10s} {'ns/elem':>8s} {'ratio':>7s}")
@@ -303,9 +303,7 @@ def main(argv=None):
               f"{t_naive1 / t_jg:.0f}× (single loop)")
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / ("projection_quick.json" if args.quick else "projection.json")
-    path.write_text(json.dumps({"machine": platform.processor() or platform.machine(),
-                                "cores": os.cpu_count(), "jax": jax.__version__, "rows": rows},
-                               indent=2))
+    path.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
     print(f"wrote {path}")
 
 

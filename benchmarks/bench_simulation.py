@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -52,6 +50,7 @@ jax.config.update("jax_enable_x64", True)  # user code: float64 benchmark (state
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+from _common import describe, machine_info  # noqa: E402
 from scipy.optimize import isotonic_regression  # noqa: E402
 
 import jgranular as jg  # noqa: E402
@@ -63,41 +62,6 @@ TARGETS = {"vs_numpy_max": 1.5, "vs_cvxopt_min": 500.0, "grad_over_forward_max":
 
 # --------------------------------------------------------------------------------------------
 # machine and timing helpers
-
-
-def machine_info():
-    cpu = platform.processor()
-    if not cpu:
-        try:
-            with open("/proc/cpuinfo") as fh:
-                names = (ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-                cpu = next(names, "")
-        except OSError:
-            cpu = ""
-    info = {
-        "processor": platform.processor(),
-        "cpu_model": cpu or platform.machine(),
-        "machine": platform.machine(),
-        "os_cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "x64": bool(jax.config.jax_enable_x64),
-    }
-    try:
-        import cvxopt
-
-        info["cvxopt"] = cvxopt.__version__
-    except ImportError:
-        info["cvxopt"] = None
-    try:
-        info["load_avg_1min_at_start"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    return info
 
 
 def block(x):
@@ -245,7 +209,11 @@ def cvxopt_project(P, G, h, m, Zpos):
 
 
 def run(quick):
-    info = machine_info()
+    try:
+        import cvxopt
+    except ImportError:
+        cvxopt = None
+    info = machine_info(scipy=scipy, cvxopt=cvxopt)
     n = 200 if quick else 2000
     dt = 1e-2 if quick else 1e-3
     T = 3.0
@@ -264,9 +232,7 @@ def run(quick):
 
     print(f"bench_simulation{' --quick' if quick else ''}: float64 (this script enables "
           "jax_enable_x64; the library never does)")
-    print(f"machine: {info['cpu_model']} | platform.processor()={info['processor']!r} | "
-          f"os.cpu_count()={info['os_cpu_count']} | jax {info['jax']} ({info['jax_backend']}) | "
-          f"numpy {info['numpy']} | scipy {info['scipy']} | cvxopt {info['cvxopt']}")
+    print(f"{describe(info)} | scipy {info['scipy']} | cvxopt {info['cvxopt']}")
     print(f"scene: two equal blocks, N = {n}, dt = {dt}, T = {T} ({steps} steps), memory "
           f"adhesion, save_at = {save_at}\n")
 

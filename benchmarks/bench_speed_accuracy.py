@@ -94,8 +94,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
@@ -107,32 +105,12 @@ jax.config.update("jax_enable_x64", True)  # user code: float64 available (state
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import describe, machine_info  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SLOW_CALL_S = 0.25
-
-
-def machine_info():
-    cpu = platform.processor()
-    if not cpu:
-        try:
-            with open("/proc/cpuinfo") as fh:
-                names = (ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-                cpu = next(names, "")
-        except OSError:
-            cpu = ""
-    info = {"processor": platform.processor(), "cpu_model": cpu or platform.machine(),
-            "os_cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "jax": jax.__version__,
-            "jax_backend": jax.default_backend(), "numpy": np.__version__,
-            "x64": bool(jax.config.jax_enable_x64)}
-    try:
-        info["load_avg_1min_at_start"] = os.getloadavg()[0]
-    except OSError:
-        pass
-    return info
 
 
 # --------------------------------------------------------------------------------------------
@@ -301,8 +279,7 @@ def run(quick):
     specs = scene_specs(quick)
     print(f"bench_speed_accuracy{' --quick' if quick else ''}: this script enables "
           "jax_enable_x64 (float64 and float32 runs; the library never sets it)")
-    print(f"machine: {info['cpu_model']} | platform.processor()={info['processor']!r} | "
-          f"os.cpu_count()={info['os_cpu_count']} | jax {info['jax']} ({info['jax_backend']})")
+    print(describe(info))
     t_start = time.perf_counter()
     rows, checks, scenes_out = [], {}, {}
     dtypes = ("float64",) if quick else ("float64", "float32")

@@ -124,6 +124,7 @@ def _bench(args):
     for name in chosen:
         if name not in names:
             raise UsageError(f"jgranular bench: unknown benchmark {name!r}; have {names}")
+    sys.path.insert(0, str(folder))  # the scripts import their shared helpers (_common.py)
     for name in chosen:
         sys.argv = [f"bench_{name}.py"] + (["--quick"] if args.quick else [])
         runpy.run_path(str(folder / f"bench_{name}.py"), run_name="__main__")

@@ -1,0 +1,48 @@
+"""What every benchmark script records with its numbers: the machine they were measured on.
+
+Imported by the ``bench_*.py`` scripts as ``from _common import ...``: their folder is on
+``sys.path`` when they run as scripts, and ``jgranular bench`` puts it there.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+
+import jax
+import numpy as np
+
+
+def machine_info(**extra_versions):
+    """CPU model, core count, platform, library versions, x64 flag, 1-min load at the start.
+
+    ``platform.processor()`` is empty on some Linux boxes; the model name then comes from
+    /proc/cpuinfo. ``extra_versions``: {name: module} of further libraries to record.
+    """
+    cpu = platform.processor()
+    if not cpu:
+        try:
+            with open("/proc/cpuinfo") as fh:
+                names = (ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
+                cpu = next(names, "")
+        except OSError:
+            cpu = ""
+    info = {"processor": platform.processor(), "cpu_model": cpu or platform.machine(),
+            "machine": platform.machine(), "os_cpu_count": os.cpu_count(),
+            "platform": platform.platform(), "python": platform.python_version(),
+            "jax": jax.__version__, "jax_backend": jax.default_backend(),
+            "numpy": np.__version__, "x64": bool(jax.config.jax_enable_x64)}
+    for name, module in extra_versions.items():
+        info[name] = getattr(module, "__version__", None)
+    try:
+        info["load_avg_1min_at_start"] = os.getloadavg()[0]
+    except OSError:
+        pass
+    return info
+
+
+def describe(info):
+    """One line for the top of a benchmark's output."""
+    load = info.get("load_avg_1min_at_start", "?")
+    return (f"machine: {info['cpu_model']} | {info['os_cpu_count']} cores | jax {info['jax']} "
+            f"({info['jax_backend']}) | numpy {info['numpy']} | load {load}")
