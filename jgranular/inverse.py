@@ -364,6 +364,17 @@ def _check_particles(particles, n):
     return tuple(int(i) for i in p)
 
 
+def _check_data(scene, t_obs, particles, X_obs, U_obs):
+    """Observation times, observed particles and the [T, P] observations (U_obs optional)."""
+    t_obs = _check_times(t_obs)
+    particles = _check_particles(particles, scene.n)
+    shape = (len(t_obs), scene.n if particles is None else len(particles))
+    X_obs = _check_observations(X_obs, "X_obs", shape, scene.dtype)
+    if U_obs is not None:
+        U_obs = _check_observations(U_obs, "U_obs", shape, scene.dtype)
+    return t_obs, particles, X_obs, U_obs
+
+
 def _check_observations(values, name, shape, dtype):
     if isinstance(values, jax.core.Tracer):
         raise TypeError(f"{name} must be a concrete array, got a tracer")
@@ -518,12 +529,7 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
         maxiter = _DEFAULT_MAXITER.get(method, 500) if isinstance(method, str) else 500
     maxiter = _check_positive(maxiter, "maxiter", integer=True)
 
-    t_obs = _check_times(t_obs)
-    particles = _check_particles(particles, scene.n)
-    shape = (len(t_obs), scene.n if particles is None else len(particles))
-    X_obs = _check_observations(X_obs, "X_obs", shape, scene.dtype)
-    if U_obs is not None:
-        U_obs = _check_observations(U_obs, "U_obs", shape, scene.dtype)
+    t_obs, particles, X_obs, U_obs = _check_data(scene, t_obs, particles, X_obs, U_obs)
     n_obs = X_obs.size * (2 if U_obs is not None else 1)
     if n_obs <= len(names):
         raise ValueError(f"need more observations ({n_obs}) than parameters {names}")
@@ -612,12 +618,7 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
     quadrature = _check_choice(quadrature, "quadrature", QUADRATURES)
     dt = _check_positive(dt, "dt")
     u_weight = _check_positive(u_weight, "u_weight")
-    t_obs = _check_times(t_obs)
-    particles = _check_particles(particles, scene.n)
-    shape = (len(t_obs), scene.n if particles is None else len(particles))
-    X_obs = _check_observations(X_obs, "X_obs", shape, scene.dtype)
-    if U_obs is not None:
-        U_obs = _check_observations(U_obs, "U_obs", shape, scene.dtype)
+    t_obs, particles, X_obs, U_obs = _check_data(scene, t_obs, particles, X_obs, U_obs)
     grids = []
     for name, values in (("alphas", alphas), ("t_stars", t_stars)):
         v = np.atleast_1d(np.asarray(values, np.float64))
