@@ -82,20 +82,17 @@ def time_grid(t_final, dt, save_at):
         save[-1] = t_final
     else:
         save = np.concatenate([[0.0], save_at]) if save_at[0] > 0 else np.asarray(save_at)
-    starts, sizes, slots = [], [], []
-    for i in range(len(save) - 1):
-        a, b = save[i], save[i + 1]
-        c = max(1, int(math.ceil((b - a) / dt * (1 - 1e-12))))
-        edges = a + (b - a) * np.arange(c + 1) / c
-        edges[-1] = b
-        starts.append(edges[:-1])
-        sizes.append(np.diff(edges))
-        slot = np.full(c, len(save))
-        slot[-1] = i + 1
-        slots.append(slot)
-    if starts:
-        return save, np.concatenate(starts), np.concatenate(sizes), np.concatenate(slots)
-    return save, np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+    # interval i = [a_i, b_i] in c_i steps; step j of it starts at a_i + (b_i − a_i)·j / c_i
+    a, b = save[:-1], save[1:]
+    c = np.maximum(1, np.ceil((b - a) / dt * (1 - 1e-12)).astype(np.int64))
+    interval = np.repeat(np.arange(len(a)), c)
+    j = np.arange(interval.size) - np.repeat(np.cumsum(c) - c, c)
+    span, cc = (b - a)[interval], c[interval]
+    starts = a[interval] + span * j / cc
+    last = j + 1 == cc
+    ends = np.where(last, b[interval], a[interval] + span * (j + 1) / cc)
+    slots = np.where(last, interval + 1, len(save))
+    return save, starts, ends - starts, slots
 
 
 def _check_number(value, name):

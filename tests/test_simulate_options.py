@@ -1,12 +1,15 @@
 """simulate() options that must not change results: checkpoint=, progress=, outputs=, and the
 direct evaluation of the lagrangian model for position-blind forces."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jgranular as jg
+from jgranular._simulate import time_grid
 
 SCENE = jg.two_blocks(40)
 FORCE = jg.SwitchingForce(0.5, 1.0)
@@ -74,3 +77,34 @@ def test_direct_lagrangian_equals_stepping():
                                    err_msg=name)
     # collisions did happen (else the check above is vacuous): some pool has > 1 particle
     assert bool(jnp.any(b.Gamma != 0))
+
+
+def _time_grid_by_interval(t_final, dt, save_at):
+    """Reference: the step plan built one save interval at a time."""
+    save = time_grid(t_final, dt, save_at)[0]
+    starts, sizes, slots = [], [], []
+    for i in range(len(save) - 1):
+        a, b = save[i], save[i + 1]
+        c = max(1, int(math.ceil((b - a) / dt * (1 - 1e-12))))
+        edges = a + (b - a) * np.arange(c + 1) / c
+        edges[-1] = b
+        starts.append(edges[:-1])
+        sizes.append(np.diff(edges))
+        slots.append(np.r_[np.full(c - 1, len(save)), i + 1])
+    cat = (lambda x: np.concatenate(x) if x else np.zeros(0))  # noqa: E731
+    return save, cat(starts), cat(sizes), cat(slots)
+
+
+@pytest.mark.parametrize("t_final, dt, save_at", [
+    (3.0, 1e-3, None), (3.0, 0.07, None), (1.0, 0.3, None), (0.0, 0.1, None),
+    (3.0, 0.01, (0.64, 1.0, 1.5, 2.0, 3.0)), (2.0, 0.5, (0.0, 0.1, 0.1001, 2.0)),
+    (1.0, 2.0, (0.25, 1.0)), (3.0, 2.0 ** -7, (1.0 / 3.0, 2.0, 3.0))])
+def test_time_grid_is_exact_and_vectorised(t_final, dt, save_at):
+    got = time_grid(t_final, dt, None if save_at is None else np.asarray(save_at))
+    ref = _time_grid_by_interval(t_final, dt, None if save_at is None else np.asarray(save_at))
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(g, r)  # bitwise: the steps land on the save times
+    save, starts, sizes, slots = got
+    assert np.all(sizes <= dt * (1 + 1e-12)) and np.all(sizes > 0)
+    np.testing.assert_array_equal(slots[slots < len(save)], np.arange(1, len(save)))
+    np.testing.assert_allclose((starts + sizes)[slots < len(save)], save[1:], rtol=1e-15)
