@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import platform
+import time
 
 import jax
 import numpy as np
@@ -46,3 +47,16 @@ def describe(info):
     load = info.get("load_avg_1min_at_start", "?")
     return (f"machine: {info['cpu_model']} | {info['os_cpu_count']} cores | jax {info['jax']} "
             f"({info['jax_backend']}) | numpy {info['numpy']} | load {load}")
+
+
+def wall_times(fn, repeats):
+    """Call ``fn()`` ``repeats`` times, each waited for; (list of wall times in s, last result).
+
+    No warm-up: the first time includes compilation when ``fn`` is new (callers that want it
+    separated time one call first)."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return times, out

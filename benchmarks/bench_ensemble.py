@@ -21,12 +21,12 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def _worker(B, n, repeat):
     import statistics
-    import time
 
     import jax
 
     jax.config.update("jax_enable_x64", True)  # user code: float64 on purpose
     import jax.numpy as jnp
+    from _common import wall_times
 
     import jgranular as jg
 
@@ -41,12 +41,8 @@ def _worker(B, n, repeat):
 
     out = {}
     for label, mesh in (("vmap, 1 device", None), ("shard_map, 2 devices", "auto")):
-        jax.block_until_ready(jg.ensemble(fn, forces, mesh=mesh))
-        times = []
-        for _ in range(repeat):
-            start = time.perf_counter()
-            jax.block_until_ready(jg.ensemble(fn, forces, mesh=mesh))
-            times.append(time.perf_counter() - start)
+        jax.block_until_ready(jg.ensemble(fn, forces, mesh=mesh))  # compile
+        times, _ = wall_times(lambda mesh=mesh: jg.ensemble(fn, forces, mesh=mesh), repeat)
         out[label] = statistics.median(times)
     print(json.dumps(out))
 

@@ -17,7 +17,6 @@ the load average is recorded with the numbers.
 import argparse
 import json
 import os
-import time
 from pathlib import Path
 
 import jax
@@ -26,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import machine_info  # noqa: E402
+from _common import machine_info, wall_times  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular._cli import atomic_write  # noqa: E402
@@ -36,19 +35,12 @@ START = (0.3, 0.7)
 SIGMA = 1e-3
 
 
-def _timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    jax.block_until_ready(out)
-    return out, time.perf_counter() - t
-
-
 def _first_and_best(fn, repeats):
     """(output, seconds of the first call (compile + run), best of ``repeats`` later calls).
 
     Best, not median: the machine is shared, and other jobs only ever add time."""
-    out, first = _timed(fn)
-    return out, first, min(_timed(fn)[1] for _ in range(repeats))
+    (first,), out = wall_times(fn, 1)
+    return out, first, min(wall_times(fn, repeats)[0])
 
 
 def _summary(res, truth):

@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)  # a benchmark script is user code: float64 on purpose
 import jax.numpy as jnp  # noqa: E402
-from _common import describe, machine_info  # noqa: E402
+from _common import describe, machine_info, wall_times  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
@@ -29,12 +28,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _median_time(fn, *args, repeat=5):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
+    jax.block_until_ready(fn(*args))  # compile
+    times, _ = wall_times(lambda: fn(*args), repeat)
     return statistics.median(times), min(times), max(times)
 
 

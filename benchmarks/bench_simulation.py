@@ -51,6 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 from _common import describe, machine_info  # noqa: E402
+from _common import wall_times as timed  # noqa: E402
 from scipy.optimize import isotonic_regression  # noqa: E402
 
 import jgranular as jg  # noqa: E402
@@ -66,16 +67,6 @@ TARGETS = {"vs_numpy_max": 1.5, "vs_cvxopt_min": 500.0, "grad_over_forward_max":
 
 def block(x):
     return jax.block_until_ready(x)
-
-
-def timed(fn, repeats):
-    """Run ``fn`` ``repeats`` times; return the list of wall times (s) and the last result."""
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = block(fn())
-        times.append(time.perf_counter() - t0)
-    return times, out
 
 
 def summary(times):

@@ -105,7 +105,7 @@ jax.config.update("jax_enable_x64", True)  # user code: float64 available (state
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import describe, machine_info  # noqa: E402
+from _common import describe, machine_info, wall_times  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
@@ -201,18 +201,11 @@ def run_timed(scene, force, spec, dt, memory, quadrature):
                                                  save_at=spec["save_at"], memory=memory,
                                                  quadrature=quadrature, outputs=("X",)))
 
-    t0 = time.perf_counter()
-    call()
-    first = time.perf_counter() - t0
-    times = []
-    t0 = time.perf_counter()
-    traj = call()
-    times.append(time.perf_counter() - t0)
+    (first,), _ = wall_times(call, 1)
+    times, traj = wall_times(call, 1)
     if times[0] < SLOW_CALL_S:
-        for _ in range(2):
-            t0 = time.perf_counter()
-            traj = call()
-            times.append(time.perf_counter() - t0)
+        more, traj = wall_times(call, 2)
+        times += more
     med = statistics.median(times)
     return traj, dict(wall_s=med, wall_s_min=min(times), wall_s_max=max(times),
                       repeats=len(times), compile_s=max(first - med, 0.0))
