@@ -69,22 +69,27 @@ def time_grid(t_final, dt, save_at):
     """Host-side step plan: every save time is landed on exactly.
 
     The interval between consecutive save times s_k < s_{k+1} is cut into
-    c = ceil((s_{k+1} − s_k)/dt) equal steps, so no step is longer than ``dt`` and a save
-    time on the grid k·dt keeps steps of exactly ``dt``. Default (``save_at=None``): save
-    after every step of the grid 0, dt, 2dt, …, with a shorter last step onto ``t_final``.
+    c = ceil((s_{k+1} − s_k)/dt) equal steps (up to the rounding of the s_k: an interval of
+    dt·(1 + 1e-11) at s_k/dt = 1e5 is one step), so no step is longer than ``dt`` beyond that
+    rounding and a save time on the grid k·dt keeps steps of ``dt``. Default
+    (``save_at=None``): save after every step of the grid 0, dt, 2dt, …, with a shorter last
+    step onto ``t_final``.
 
     Returns numpy float64 (save_times [T], step_start [K], step_size [K], slot [K]) where
     slot[j] is the frame that step j ends on, or T when it ends on no save time.
     """
     if save_at is None:
-        k = int(math.ceil(t_final / dt * (1 - 1e-12)))
+        k = int(math.ceil(t_final / dt - 1e-12 - 4 * np.finfo(np.float64).eps * t_final / dt))
         save = np.minimum(np.arange(k + 1) * dt, t_final)
         save[-1] = t_final
     else:
         save = np.concatenate([[0.0], save_at]) if save_at[0] > 0 else np.asarray(save_at)
-    # interval i = [a_i, b_i] in c_i steps; step j of it starts at a_i + (b_i − a_i)·j / c_i
+    # interval i = [a_i, b_i] in c_i steps; step j of it starts at a_i + (b_i − a_i)·j / c_i.
+    # b − a carries the rounding of a and b (up to 2 ulp(b), 1e-11 of dt at b/dt = 1e5): an
+    # interval that is dt up to that rounding takes one step, not two
     a, b = save[:-1], save[1:]
-    c = np.maximum(1, np.ceil((b - a) / dt * (1 - 1e-12)).astype(np.int64))
+    slack = 1e-12 + 4 * np.finfo(np.float64).eps * np.maximum(np.abs(a), np.abs(b)) / dt
+    c = np.maximum(1, np.ceil((b - a) / dt - slack).astype(np.int64))
     interval = np.repeat(np.arange(len(a)), c)
     j = np.arange(interval.size) - np.repeat(np.cumsum(c) - c, c)
     span, cc = (b - a)[interval], c[interval]

@@ -79,32 +79,46 @@ def test_direct_lagrangian_equals_stepping():
     assert bool(jnp.any(b.Gamma != 0))
 
 
-def _time_grid_by_interval(t_final, dt, save_at):
+def _plan_by_interval(save, dt):
     """Reference: the step plan built one save interval at a time."""
-    save = time_grid(t_final, dt, save_at)[0]
     starts, sizes, slots = [], [], []
     for i in range(len(save) - 1):
         a, b = save[i], save[i + 1]
-        c = max(1, int(math.ceil((b - a) / dt * (1 - 1e-12))))
+        c = max(1, round((b - a) / dt)) if abs((b - a) / dt - round((b - a) / dt)) < 1e-9 \
+            else math.ceil((b - a) / dt)
         edges = a + (b - a) * np.arange(c + 1) / c
         edges[-1] = b
         starts.append(edges[:-1])
         sizes.append(np.diff(edges))
         slots.append(np.r_[np.full(c - 1, len(save)), i + 1])
     cat = (lambda x: np.concatenate(x) if x else np.zeros(0))  # noqa: E731
-    return save, cat(starts), cat(sizes), cat(slots)
+    return cat(starts), cat(sizes), cat(slots)
 
 
-@pytest.mark.parametrize("t_final, dt, save_at", [
-    (3.0, 1e-3, None), (3.0, 0.07, None), (1.0, 0.3, None), (0.0, 0.1, None),
-    (3.0, 0.01, (0.64, 1.0, 1.5, 2.0, 3.0)), (2.0, 0.5, (0.0, 0.1, 0.1001, 2.0)),
-    (1.0, 2.0, (0.25, 1.0)), (3.0, 2.0 ** -7, (1.0 / 3.0, 2.0, 3.0))])
-def test_time_grid_is_exact_and_vectorised(t_final, dt, save_at):
-    got = time_grid(t_final, dt, None if save_at is None else np.asarray(save_at))
-    ref = _time_grid_by_interval(t_final, dt, None if save_at is None else np.asarray(save_at))
-    for g, r in zip(got, ref, strict=True):
-        np.testing.assert_array_equal(g, r)  # bitwise: the steps land on the save times
-    save, starts, sizes, slots = got
-    assert np.all(sizes <= dt * (1 + 1e-12)) and np.all(sizes > 0)
+@pytest.mark.parametrize("t_final, dt, save_at, K", [
+    (3.0, 1e-3, None, 3000), (3.0, 0.07, None, 43), (1.0, 0.3, None, 4), (0.0, 0.1, None, 0),
+    (1.0, 1e-5, None, 100_000), (100.0, 1e-3, None, 100_000),
+    (3.0, 0.01, (0.64, 1.0, 1.5, 2.0, 3.0), 300), (2.0, 0.5, (0.0, 0.1, 0.1001, 2.0), 6),
+    (1.0, 2.0, (0.25, 1.0), 2), (3.0, 2.0 ** -7, (1.0 / 3.0, 2.0, 3.0), 385)])
+def test_time_grid(t_final, dt, save_at, K):
+    save, starts, sizes, slots = time_grid(t_final, dt, None if save_at is None
+                                           else np.asarray(save_at))
+    if save_at is None:  # every step saved, a shorter last step onto t_final
+        expected = np.minimum(np.arange(K + 1) * dt, t_final)
+        expected[-1] = t_final
+    else:
+        expected = np.asarray(save_at if save_at[0] == 0 else (0.0,) + save_at)
+    np.testing.assert_array_equal(save, expected)
+    assert len(starts) == K  # no extra steps from the rounding of long grids
+    for g, r in zip((starts, sizes, slots), _plan_by_interval(save, dt), strict=True):
+        np.testing.assert_array_equal(g, r)  # bitwise
+    assert np.all(sizes <= dt * (1 + 1e-10)) and np.all(sizes > 0)
     np.testing.assert_array_equal(slots[slots < len(save)], np.arange(1, len(save)))
     np.testing.assert_allclose((starts + sizes)[slots < len(save)], save[1:], rtol=1e-15)
+
+
+def test_trajectory_times_are_the_save_times():
+    traj = jg.simulate(SCENE, FORCE, 3.0, 0.01, save_at=SAVE, outputs=("X",))
+    np.testing.assert_array_equal(np.asarray(traj.t), [0.0, *SAVE])
+    traj = jg.simulate(SCENE, FORCE, 0.05, 0.01, outputs=("X",))
+    np.testing.assert_allclose(np.asarray(traj.t), np.arange(6) * 0.01, rtol=0, atol=1e-15)
