@@ -5,11 +5,12 @@ Derivative rule
 Inside a pool B the solution is the weighted mean of the data, so the Jacobian is block
 averaging: ``∂S_i/∂y_j = w_j / w(B)`` and ``∂S_i/∂w_j = (y_j − S_B) / w(B)`` for i, j ∈ B.
 The rule is written once, as a ``jax.custom_jvp`` whose tangent map is linear and built from
-a segment sum over the pools, divided by each pool's weight, which the kernel returns (O(N),
-nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's transpose of that linear map — one
-segment sum and a gather again — so forward mode (``jvp``, ``jacfwd``, needed by Gauss-Newton
-fitting) and reverse mode both work and cost the same (measured inside one program: a VJP
-costs 1.15–1.2 forwards, ``benchmarks/bench_projection.py``).
+a segment sum over the pools, divided by each pool's weight (the kernel's, or its accurate
+re-summation below float64; O(N), nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's
+transpose of that linear map — one segment sum and a gather again — so forward mode
+(``jvp``, ``jacfwd``, needed by Gauss-Newton fitting) and reverse mode both work and cost the
+same (measured inside one program: a VJP costs 1.3–1.6 forwards,
+``benchmarks/bench_projection.py``).
 A ``jax.custom_vjp`` would have blocked forward mode altogether, which is why we do not use one.
 Second order: forward over reverse (``jax.hessian``) and forward over forward work (the rule's
 own arithmetic, kernel included, is differentiated in forward mode; tested against JᵀJ and
@@ -71,10 +72,13 @@ def _pav_accurate(y, w, start, with_weights=False):
     equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4 uncorrected
     (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
     """
-    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights)
     n = y.shape[-1]
-    if jnp.finfo(S.dtype).bits >= 64:
-        return (S, ids, *W)
+    out_dtype = y.dtype
+    if jnp.finfo(out_dtype).bits < 32:  # float16, bfloat16: the kernel and this in float32
+        y, w = y.astype(jnp.float32), w.astype(jnp.float32)
+    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights)
+    if jnp.finfo(S.dtype).bits >= 64 or n == 0:
+        return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
     first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
     last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
 
@@ -94,8 +98,8 @@ def _pav_accurate(y, w, start, with_weights=False):
                                 with_weights=True)
         return m2[ids], ids2[ids], W2[ids]
 
-    out = lax.cond(inverted, remerge, lambda _: (mean, ids, sw[ids]), None)
-    return out if with_weights else out[:2]
+    S, ids, W = lax.cond(inverted, remerge, lambda _: (mean, ids, sw[ids]), None)
+    return (S.astype(out_dtype), ids, W.astype(out_dtype))[:3 if with_weights else 2]
 
 
 @jax.custom_jvp
@@ -120,7 +124,7 @@ def isotonic_with_pools(y, w, start=None):
 
     ``start[i]`` True forbids pooling element i with element i − 1 (independent segments);
     None (no barriers) runs the kernel without the barrier test, 3 ns per element cheaper.
-    Returns ``(S [..., n], block_id int32 [..., n])``.
+    Returns ``(S [n], block_id int32 [n])`` (batch axes through ``vmap``).
     """
     return _isotonic_with_pools(y, w, start)
 
@@ -157,7 +161,7 @@ def isotonic_regression(y, weights=None):
 def _as_float_vector(x, name, like=None):
     if not isinstance(x, jax.core.Tracer):
         arr = np.asarray(x)
-        if arr.dtype.kind not in "fiub":
+        if arr.dtype.kind not in "fiub" and not jnp.issubdtype(arr.dtype, jnp.floating):
             raise TypeError(f"{name} must be a real array, got dtype {arr.dtype}")
     x = jnp.asarray(x)
     if x.ndim != 1:

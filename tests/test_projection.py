@@ -135,6 +135,28 @@ def test_float32_in_float32_out():
     np.testing.assert_allclose(np.asarray(S), scipy_iso(y, w.astype(np.float64)), atol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16])
+def test_narrow_floats_in_and_out(dtype):
+    # computed in float32 (kernel and correction), returned in the input's dtype; the
+    # derivative rule and the projection too
+    rng = np.random.default_rng(5)
+    y = jnp.asarray(rng.standard_normal(40), dtype)
+    w = jnp.asarray(rng.uniform(0.5, 2.0, 40), dtype)
+    S = jg.isotonic_regression(y, w)
+    assert S.dtype == dtype
+    ref = scipy_iso(np.asarray(y, np.float64), np.asarray(w, np.float64))
+    np.testing.assert_allclose(np.asarray(S, np.float64), ref, atol=4 * float(jnp.finfo(dtype).eps))
+    g = jax.grad(lambda y: jnp.sum(jg.isotonic_regression(y, w) ** 2).astype(jnp.float32))(y)
+    assert g.dtype == dtype and np.all(np.isfinite(np.asarray(g, np.float32)))
+    assert jg.project(y, w).dtype == dtype
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_empty_input(dtype):
+    S = jg.isotonic_regression(jnp.zeros(0, dtype))
+    assert S.shape == (0,) and S.dtype == dtype
+
+
 def test_integer_input_gives_default_float():
     S = jg.isotonic_regression(jnp.array([3, 1, 2]))
     assert jnp.issubdtype(S.dtype, jnp.floating)
