@@ -31,8 +31,17 @@ def _free_displacement(alpha, t_star, t):
     return D, dD
 
 
+def _check_closed_form(alpha, t_star):
+    # the formulas assume a force that first compresses (α ≥ 0) from t = 0 (t* ≥ 0)
+    if not alpha >= 0:
+        raise ValueError(f"the closed form needs alpha >= 0 (compression first), got {alpha}")
+    if not t_star >= 0:
+        raise ValueError(f"the closed form needs t_star >= 0, got {t_star}")
+
+
 def contact_time(alpha, t_star, gap):
     """First time the blocks touch: D(t_c) = g/2, or inf when they never do."""
+    _check_closed_form(alpha, t_star)
     if gap <= 0:
         return 0.0
     if alpha <= 0:
@@ -108,6 +117,7 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
     if memory not in ("adhesion", "lagrangian"):
         raise ValueError(f"memory must be 'adhesion' or 'lagrangian', got {memory!r}")
     alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
+    _check_closed_form(alpha, t_star)
     left, g, m = _blocks(scene, xs)
     sigma = np.where(left, 1.0, -1.0)
     X0 = np.asarray(scene.X0, float)

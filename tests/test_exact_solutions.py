@@ -60,6 +60,14 @@ def test_closed_form_event_times():
     assert jg.exact.contact_time(0.5, 0.5, 0.2) == pytest.approx(1 - math.sqrt(0.1), abs=1e-15)
     assert jg.exact.contact_time(0.5, 0.5, 0.3) == math.inf
     assert jg.exact.release_time(0.5, 0.5, 0.3) == math.inf
+    # outside the closed form's assumptions: an error, not a wrong answer
+    for alpha, t_star in ((-0.5, 1.0), (0.5, -0.5)):
+        with pytest.raises(ValueError, match="closed form"):
+            jg.exact.contact_time(alpha, t_star, 0.2)
+        with pytest.raises(ValueError, match="closed form"):
+            jg.exact.two_blocks(jg.two_blocks(10), jg.SwitchingForce(alpha, t_star), [1.0])
+    with pytest.raises(ValueError, match="closed form"):
+        jg.exact.contact_time(math.nan, 1.0, 0.2)
     assert jg.exact.block_gap(jg.two_blocks(20, gap=0.3)) == pytest.approx(0.3, abs=1e-14)
 
 
