@@ -126,14 +126,14 @@ def _format_table(table):
 
 
 def simulate_to_file(args):
-    """`jgranular simulate ... --out FILE.npz`: keys t, X, U, U_free, Gamma, m, X0, rho_max."""
+    """`jgranular simulate ... --out FILE.npz` (``_io.save_trajectory_npz``: keys t, X, U,
+    U_free, Gamma, m, X0, U0, rho_max)."""
     if not str(args.out).endswith(".npz"):
         raise UsageError(f"jgranular simulate: --out must name a .npz file, got {args.out!r}")
     if args.x64:
         _enable_x64()
-    import jax.numpy as jnp
-
     import jgranular as jg
+    from jgranular._io import save_trajectory_npz
 
     two = args.scene == "two-blocks"
     n = args.n if args.n is not None else (2000 if two else 1000)
@@ -146,9 +146,5 @@ def simulate_to_file(args):
                            memory=args.memory, quadrature=args.quadrature)
     except (ValueError, TypeError) as e:
         raise UsageError(f"jgranular simulate: {e}") from None
-    rho = np.ones(n) if scene.rho_max is None else np.broadcast_to(np.asarray(scene.rho_max), (n,))
-    arrays = {k: np.asarray(getattr(traj, k)) for k in ("t", "X", "U", "U_free", "Gamma")}
-    arrays |= {"m": np.asarray(scene.m), "X0": np.asarray(scene.X0), "rho_max": np.asarray(rho)}
-    atomic_write(args.out, lambda fh: np.savez(fh, **arrays))
-    del jnp
-    print(f"wrote {args.out}: {len(arrays['t'])} frames of {n} particles")
+    save_trajectory_npz(args.out, traj, scene)
+    print(f"wrote {args.out}: {len(traj.t)} frames of {n} particles")
