@@ -33,7 +33,7 @@ def _scalar_leaf(value, name, *, allow_inf):
     if isinstance(value, jax.core.Tracer):
         return value
     arr = np.asarray(value)
-    if arr.dtype.kind not in "fiu" or arr.dtype.kind == "b":
+    if arr.dtype.kind not in "fiu":
         raise TypeError(f"{name} must be a real number, got {value!r}")
     if arr.ndim == 0:
         v = float(arr)

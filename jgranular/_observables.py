@@ -36,7 +36,6 @@ def contact_starts(S, m, rho_max=None):
     return jnp.concatenate([jnp.ones((1,), bool), gap > 64 * eps * scale])
 
 
-_segmented_cumsum = segmented_cumsum  # (it lives in _sums, shared with the projection)
 
 
 def pool_velocity(U_free, m, starts, memory):
@@ -69,7 +68,7 @@ def adhesion_potential(U, U_free, m, starts):
     The sum restarts at every pool (a global cumsum would let round-off leak from one pool to
     the next); Γ is exactly 0 off congested pools.
     """
-    G = _segmented_cumsum(m * (U - U_free), starts)
+    G = segmented_cumsum(m * (U - U_free), starts)
     return jnp.where(congested(starts), G, jnp.zeros_like(G))
 
 

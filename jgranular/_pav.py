@@ -373,7 +373,7 @@ def _bcast(x, batched, shape):
 
 
 @functools.cache
-def _batched_fn(method, barriers, with_weights=False):
+def _batched_fn(method, barriers, with_weights):
     """custom_vmap'd kernel on [B, n] arrays: ``fn(y, w)`` or ``fn(y, w, start)``.
 
     A vmap over it (nested vmap of ``pav``) folds the new batch axis into the
@@ -534,8 +534,8 @@ def pav_batched(y, w, start=None, method="auto"):
 @functools.partial(jax.jit, static_argnums=3)
 def _batched_jit(y, w, start, method):
     if start is None:
-        return _batched_fn(method, False)(y, w)
-    return _batched_fn(method, True)(y, w, start)
+        return _batched_fn(method, False, False)(y, w)
+    return _batched_fn(method, True, False)(y, w, start)
 
 
 # ---------------------------------------------------------------------------
@@ -568,7 +568,7 @@ def _scipy_rows(y, w, start):
 
 
 def pav_scipy(y, w, start=None):
-    """Same contract as ``pav``, computed on the host by ``scipy.optimize.isotonic_regression``.
+    """``pav`` (no ``with_weights``) computed on the host by scipy's ``isotonic_regression``.
 
     Optional backend (``jax.pure_callback``; needs scipy; the callback costs
     ~0.3 ms per call on a 2-core CPU, ``benchmarks/bench_projection.py``, and
@@ -576,11 +576,8 @@ def pav_scipy(y, w, start=None):
     one scipy call each.  Under ``vmap`` the callback receives the whole batch
     at once (``vmap_method="broadcast_all"``).
     """
-    y = jnp.asarray(y)
-    w = jnp.asarray(w).astype(y.dtype)
-    if y.ndim != 1 or w.shape != y.shape:
-        raise ValueError(f"pav_scipy: expected 1-D y and w of the same shape, "
-                         f"got {y.shape}, {w.shape}")
-    start = jnp.zeros(y.shape, bool) if start is None else jnp.asarray(start).astype(bool)
+    y, w, start, out_dt = _prepare(y, w, start, 1)  # the dtypes and checks of ``pav``
+    start = jnp.zeros(y.shape, bool) if start is None else start
     out = (jax.ShapeDtypeStruct(y.shape, y.dtype), jax.ShapeDtypeStruct(y.shape, jnp.int32))
-    return jax.pure_callback(_scipy_rows, out, y, w, start, vmap_method="broadcast_all")
+    sol, bid = jax.pure_callback(_scipy_rows, out, y, w, start, vmap_method="broadcast_all")
+    return sol.astype(out_dt), bid
