@@ -128,7 +128,6 @@ def test_real_process_exits_2_without_traceback(tmp_path):
 
 
 def test_fit_reports_a_malformed_file_in_one_line(capsys, tmp_path):
-    pytest.importorskip("jgranular.inverse")
     bad = tmp_path / "obs.npz"
     bad.write_bytes(b"not a zip")
     code, _, err = _main(capsys, ["fit", str(bad)])
@@ -380,7 +379,6 @@ def test_save_refuses_what_load_would_refuse(tmp_path, run64):
 def test_file_from_jgranular_simulate_loads(tmp_path, capsys):
     # `jgranular simulate --out` (jgranular._reproduce) writes its own npz; it must satisfy
     # the loader's checks
-    pytest.importorskip("jgranular._reproduce")
     out = tmp_path / "run.npz"
     code, _, err = _main(capsys, ["simulate", "--n", "20", "--dt", "0.25", "--t-final", "1.0",
                                   "--save-at", "0.5,1", "--x64", "--out", str(out)])
@@ -391,10 +389,7 @@ def test_file_from_jgranular_simulate_loads(tmp_path, capsys):
 
 
 def test_file_from_save_trajectory_is_read_by_fit(tmp_path, run64):
-    inverse = pytest.importorskip("jgranular.inverse")
-    reader = getattr(inverse, "_load_observed", None)
-    if reader is None:
-        pytest.skip("jgranular.inverse reads files differently")
+    from jgranular.inverse import _load_observed as reader
     s, traj = run64
     p = tmp_path / "obs.npz"
     save_trajectory_npz(p, traj, s, meta={"alpha": 0.5})
@@ -404,7 +399,6 @@ def test_file_from_save_trajectory_is_read_by_fit(tmp_path, run64):
 
 
 def test_bad_simulate_values_exit_2(capsys, tmp_path):
-    pytest.importorskip("jgranular._reproduce")
     for argv, words in [(["--dt", "-1"], ["dt must be finite and > 0"]),
                         (["--dt", "nan"], ["dt"]),
                         (["--n", "1"], ["n must be at least 2"]),
@@ -418,7 +412,6 @@ def test_bad_simulate_values_exit_2(capsys, tmp_path):
 
 
 def test_fit_with_an_unknown_method_exits_2(capsys, tmp_path, run64):
-    pytest.importorskip("jgranular.inverse")
     s, traj = run64
     p = tmp_path / "obs.npz"
     save_trajectory_npz(p, traj, s)

@@ -157,7 +157,9 @@ def test_float32_projection_near_tie_is_merged_and_exactly_monotone():
     S = np.asarray(_iso(jnp.asarray(y2), jnp.asarray(w2), jnp.zeros(n + 1, bool))[0])
     ref = scipy_isotonic(y2.astype(np.float64), weights=w2.astype(np.float64)).x
     assert np.all(np.diff(S) >= 0)
-    allowed = 1e-6 if kernel <= true else abs(kernel - true) + 1e-6
+    # 16 ulp of the pool's value (measured: 6e-10, under 0.1 ulp)
+    ulps = 16 * float(np.spacing(np.float32(true)))
+    allowed = ulps if kernel <= true else abs(kernel - true) + ulps
     assert np.max(np.abs(S - ref)) <= allowed
 
 

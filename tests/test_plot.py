@@ -52,12 +52,13 @@ def test_density_on_grid(run):
     x = np.linspace(-1.2, 1.2, 50)
     img = jplot.density_on_grid(traj, scene, x)
     assert img.shape == (traj.t.shape[0], 50)
-    assert np.all(img >= 0) and np.max(img) <= 1 + 1e-5
+    # float64 run: ρ ≤ ρ* = 1 and ρ = 1 inside a block up to round-off (measured 3.6e-15)
+    assert np.all(img >= 0) and np.max(img) <= 1 + 1e-13
     # t = 0: inside a block ρ = 1, far outside 0
-    assert img[0, np.argmin(np.abs(x + 0.6))] == pytest.approx(1.0, rel=1e-5)
+    assert img[0, np.argmin(np.abs(x + 0.6))] == pytest.approx(1.0, rel=1e-13)
     assert img[0, 0] == 0.0
     rel = jplot.density_on_grid(traj, scene, x, relative=True)
-    np.testing.assert_allclose(rel, img, rtol=1e-6)  # ρ* = 1
+    np.testing.assert_array_equal(rel, img)  # ρ* = 1: divided by exactly 1
 
 
 def test_density_image(run):

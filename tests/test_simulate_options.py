@@ -26,7 +26,7 @@ def test_checkpoint_same_forward_and_gradient(checkpoint):
     g0 = jax.grad(_loss)(FORCE)
     g1 = jax.grad(lambda f: _loss(f, checkpoint=checkpoint))(FORCE)
     np.testing.assert_allclose(_loss(FORCE, checkpoint=checkpoint), _loss(FORCE), rtol=0)
-    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
+    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     # a real sensitivity (not identically zero), so the comparison above means something
     assert float(g0.t_star) != 0.0
@@ -46,7 +46,7 @@ def test_progress_prints_and_changes_nothing(capfd):
     lines = [ln for ln in err.splitlines() if ln.startswith("jgranular.simulate: step")]
     assert 10 <= len(lines) <= 25, err
     assert lines[-1].startswith("jgranular.simulate: step 300/300")
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
 
 
