@@ -337,7 +337,7 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
     keep_pools = any(k in outputs for k in ("U", "Gamma")) and not direct
 
     def step(state, xs):
-        S, S_free, U_free = state
+        S, S_free, U_free = state  # S_free (the free path) only for memory="lagrangian"
         t0, h = xs
         dU, dZ = force.step(t0, h, S + Xt, U_free, quadrature)
         if memory == "adhesion":
@@ -388,7 +388,7 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
     else:
         frames = jax.tree_util.tree_map(
             lambda f: jnp.zeros((T,) + f.shape, f.dtype).at[0].set(f), first)
-    carry = ((S0, S0, U0), frames)
+    carry = ((S0, S0 if memory == "lagrangian" else None, U0), frames)
     pieces = [jax.tree_util.tree_map(lambda f: f[None], first)]
     full = (K // chunk) * chunk
     if full:
