@@ -30,7 +30,10 @@ def ensemble(fn, *batched, mesh=None):
 
     Args:
       fn: a function of unbatched arguments, e.g.
-        ``lambda scene: jg.simulate(scene, force, 3.0, 0.01, save_at=[3.0]).X``.
+        ``lambda scene: jg.simulate(scene, force, 3.0, 0.01, save_at=[3.0]).X``. The compiled
+        ensemble is cached per function object (the 64 most recent): pass the same ``fn``
+        again to reuse it; a new lambda each call compiles anew, and arrays it closes over
+        stay alive while it is cached.
       *batched: pytrees whose leaves all have the batch size B as their leading axis (build
         them with ``jax.vmap`` of a builder, or ``jax.tree.map(jnp.stack, ...)``).
       mesh: None (plain vmap on the default device), ``"auto"`` (all local devices), or a 1-D
