@@ -99,27 +99,6 @@ def test_heterogeneous_scene():
 # validation
 
 
-@pytest.mark.parametrize("kwargs, exc, match", [
-    (dict(m=[1.0, 1.0], X0=[2.0, 0.0], U0=[0.0, 0.0]), ValueError, "sorted"),
-    (dict(m=[1.0, 0.0], X0=[0.0, 2.0], U0=[0.0, 0.0]), ValueError, "positive"),
-    (dict(m=[1.0, -1.0], X0=[0.0, 2.0], U0=[0.0, 0.0]), ValueError, "positive"),
-    (dict(m=[1.0, 1.0], X0=[0.0, np.nan], U0=[0.0, 0.0]), ValueError, "finite"),
-    (dict(m=[1.0, 1.0], X0=[0.0, 2.0], U0=[np.inf, 0.0]), ValueError, "finite"),
-    (dict(m=[np.nan, 1.0], X0=[0.0, 2.0], U0=[0.0, 0.0]), ValueError, "finite"),
-    (dict(m=[1.0, 1.0], X0=[0.0, 0.5], U0=[0.0, 0.0]), ValueError, "maximal density"),
-    (dict(m=[1.0, 1.0], X0=[0.0, 2.0], U0=[0.0, 0.0], rho_max=[1.0, 0.0]), ValueError,
-     "rho_max"),
-    (dict(m=[1.0, 1.0], X0=[0.0, 2.0], U0=[0.0]), ValueError, "U0"),
-    (dict(m=[1.0, 1.0], X0=[[0.0, 2.0]], U0=[0.0, 0.0]), ValueError, "X0"),
-    (dict(m=[True, True], X0=[0.0, 2.0], U0=[0.0, 0.0]), TypeError, "m"),
-    (dict(m=np.ones(2, np.float32), X0=np.array([0.0, 2.0]), U0=np.zeros(2)), TypeError,
-     "mixed"),
-])
-def test_scene_validation(kwargs, exc, match):
-    with pytest.raises(exc, match=match):
-        jg.Scene(**kwargs)
-
-
 def test_overlap_escape_hatch_projects():
     m, X0 = np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.5, 3.0])
     s = jg.Scene(m, X0, np.zeros(3), project=True)
@@ -128,9 +107,8 @@ def test_overlap_escape_hatch_projects():
     np.testing.assert_allclose(np.asarray(s.X0), np.asarray(jg.project(X0, m)), atol=1e-15)
 
 
-def test_touching_and_sticky_scenes_are_valid():
-    jg.Scene([1.0, 1.0], [0.0, 1.0], [0.0, 0.0])  # exactly compressed: allowed
-    jg.Scene([1.0, 1.0], [0.0, 0.0], [0.0, 0.0], rho_max=np.inf)  # ρ* = ∞: coincident allowed
+def test_replace_revalidates():
+    # (the constructor's checks, with their messages, are in test_validation.py)
     with pytest.raises(ValueError, match="replace|sorted|density"):
         jg.Scene([1.0, 1.0], [0.0, 1.0], [0.0, 0.0]).replace(X0=jnp.array([0.0, 0.9]))
 
