@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import ref_pav
 from scipy.optimize import isotonic_regression as scipy_isotonic
 
 import jgranular as jg
@@ -119,13 +120,6 @@ _iso = jax.jit(isotonic_with_pools)  # one compilation per size: the sizes below
 N_BIG = 100_000
 
 
-def _segments_reference(y, w, start):
-    bounds = np.flatnonzero(np.concatenate([[True], start[1:]]))
-    ends = list(bounds[1:]) + [len(y)]
-    pieces = zip(bounds, ends, strict=True)
-    return np.concatenate([scipy_isotonic(y[a:b], weights=w[a:b]).x for a, b in pieces])
-
-
 def test_float32_projection_large_pool_is_accurate_and_monotone():
     # one pool of 1e5 elements: a single running float32 sum is off by ~1e-3 relative here
     n = N_BIG
@@ -175,7 +169,7 @@ def test_float32_projection_matches_scipy_with_segments_and_ties(seed):
     y32 = y.astype(np.float32)
     S, ids = _iso(jnp.asarray(y32), jnp.asarray(w), jnp.asarray(start))
     S, ids = np.asarray(S), np.asarray(ids)
-    ref = _segments_reference(y32.astype(np.float64), w.astype(np.float64), start)
+    ref = ref_pav(y32, w, start)[0]
     assert np.max(np.abs(S - ref)) <= 1e-6 * max(1.0, np.max(np.abs(ref)))
     seg = np.cumsum(np.concatenate([[True], start[1:]]))
     for k in np.unique(seg):

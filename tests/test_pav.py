@@ -6,35 +6,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _reference import ref_pav
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax import lax
-from scipy.optimize import isotonic_regression
 
 from jgranular._pav import pav, pav_batched, pav_scipy
 
 # ---------------------------------------------------------------------------
 # independent reference and checks
 # ---------------------------------------------------------------------------
-
-
-def ref_pav(y, w, start=None):
-    """scipy on each segment; block ids from scipy's block boundaries."""
-    y = np.asarray(y, np.float64)
-    w = np.asarray(w, np.float64)
-    n = y.size
-    start = np.zeros(n, bool) if start is None else np.asarray(start, bool)
-    bounds = [0, *(np.flatnonzero(start[1:]) + 1), n]
-    x = np.empty(n)
-    bid = np.empty(n, np.int64)
-    nblocks = 0
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        r = isotonic_regression(y[a:b], weights=w[a:b])
-        x[a:b] = r.x
-        lengths = np.diff(r.blocks)
-        bid[a:b] = nblocks + np.repeat(np.arange(lengths.size), lengths)
-        nblocks += lengths.size
-    return x, bid
 
 
 def check_structure(sol, bid, y, w, start=None, rtol=1e-12):
