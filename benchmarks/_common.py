@@ -6,12 +6,18 @@ Imported by the ``bench_*.py`` scripts as ``from _common import ...``: their fol
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
+
+from jgranular._cli import atomic_write
+
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine_info(**extra_versions):
@@ -60,3 +66,12 @@ def wall_times(fn, repeats):
         out = jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return times, out
+
+
+def write_results(name, quick, data):
+    """Write ``data`` as ``results/NAME.json`` (``NAME_quick.json`` for a smoke run,
+    git-ignored), atomically; return the path."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}{'_quick' if quick else ''}.json"
+    atomic_write(path, lambda fh: fh.write((json.dumps(data, indent=1) + "\n").encode()))
+    return path

@@ -14,9 +14,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _worker(B, n, repeat):
@@ -57,7 +54,7 @@ def main(argv=None):
     sizes = [16] if args.quick else [16, 64, 256]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     rows = []
-    from _common import describe, machine_info  # jax in this process: the workers set XLA_FLAGS
+    from _common import describe, machine_info, write_results  # (the workers set XLA_FLAGS)
 
     info = machine_info()
     print(f"{describe(info)}; two equal blocks, N = 200, 300 steps, float64")
@@ -71,9 +68,7 @@ def main(argv=None):
         rows.append({"B": B, "vmap_1_device_s": one, "shard_map_2_devices_s": two,
                      "speedup": one / two})
         print(f"{B:5d} {one:13.3f} {two:14.3f} {one / two:9.2f} {B / two:18.1f}")
-    RESULTS.mkdir(exist_ok=True)
-    path = RESULTS / ("ensemble_quick.json" if args.quick else "ensemble.json")
-    path.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
+    path = write_results("ensemble", args.quick, {"machine": info, "rows": rows})
     print(f"wrote {path}")
 
 

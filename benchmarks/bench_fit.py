@@ -15,9 +15,7 @@ the load average is recorded with the numbers.
 """
 
 import argparse
-import json
 import os
-from pathlib import Path
 
 import jax
 
@@ -25,10 +23,9 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import machine_info, wall_times  # noqa: E402
+from _common import machine_info, wall_times, write_results  # noqa: E402
 
 import jgranular as jg  # noqa: E402
-from jgranular._cli import atomic_write  # noqa: E402
 
 TRUTH = {"alpha": 0.5, "t_star": 1.0}
 START = (0.3, 0.7)
@@ -204,8 +201,7 @@ def main(argv=None):
         "model_error": model,
         "machine": info | {"load_avg_1min_at_end": os.getloadavg()[0]},
     }
-    out = Path(__file__).parent / "results" / ("fit_quick.json" if args.quick else "fit.json")
-    atomic_write(out, lambda fh: fh.write(json.dumps(result, indent=2).encode()))
+    out = write_results("fit", args.quick, result)
     print(f"wrote {out}")
 
 

@@ -12,19 +12,15 @@ of the gradient relative to one forward simulation, each measured in the same ru
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)  # a benchmark script is user code: float64 on purpose
 import jax.numpy as jnp  # noqa: E402
-from _common import describe, machine_info, wall_times  # noqa: E402
+from _common import describe, machine_info, wall_times, write_results  # noqa: E402
 
 import jgranular as jg  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _median_time(fn, *args, repeat=5):
@@ -73,9 +69,7 @@ def main(argv=None):
             gr = f"{row['grad_s'] * 1e3:9.1f}" if "grad_s" in row else f"{'-':>9s}"
             ratio = f"{row['grad_over_forward']:9.2f}" if "grad_s" in row else f"{'-':>9s}"
             print(f"{K:7d} {str(bool(ckpt)):>5s} {temp:14.2f} {fw} {gr} {ratio}")
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / ("gradient_quick.json" if args.quick else "gradient.json")
-    out.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
+    out = write_results("gradient", args.quick, {"machine": info, "rows": rows})
     print(f"wrote {out}")
 
 

@@ -26,7 +26,6 @@ import subprocess
 import sys
 import time
 import warnings
-from pathlib import Path
 
 import jax
 
@@ -36,14 +35,13 @@ if os.environ.get(_SYNC_CHILD):  # before the CPU backend starts
     jax.config.update("jax_cpu_enable_async_dispatch", False)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import describe, machine_info  # noqa: E402
+from _common import describe, machine_info, write_results  # noqa: E402
 from jax import lax  # noqa: E402
 from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular import _pav  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
 REPS_IN = 20  # calls per program in the in-program timings
 
 
@@ -301,9 +299,7 @@ def main(argv=None):
             print(f"B={B:5d} {name:50s} {t * 1e3:9.2f} ms {t / t_loop:7.2f}")
         print(f"        naive vmap / jgranular vmap = {t_naive / t_jg:.0f}× (nested loop), "
               f"{t_naive1 / t_jg:.0f}× (single loop)")
-    RESULTS.mkdir(exist_ok=True)
-    path = RESULTS / ("projection_quick.json" if args.quick else "projection.json")
-    path.write_text(json.dumps({"machine": info, "rows": rows}, indent=2))
+    path = write_results("projection", args.quick, {"machine": info, "rows": rows})
     print(f"wrote {path}")
 
 

@@ -37,11 +37,9 @@ Writes ``benchmarks/results/simulation.json`` (``simulation_quick.json`` with --
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import jax
 
@@ -50,14 +48,13 @@ jax.config.update("jax_enable_x64", True)  # user code: float64 benchmark (state
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
-from _common import describe, machine_info  # noqa: E402
+from _common import describe, machine_info, write_results  # noqa: E402
 from _common import wall_times as timed  # noqa: E402
 from scipy.optimize import isotonic_regression  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular._simulate import time_grid  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
 TARGETS = {"vs_numpy_max": 1.5, "vs_cvxopt_min": 500.0, "grad_over_forward_max": 4.0}
 
 
@@ -405,9 +402,7 @@ def run(quick):
                         "steps": int(step_plan(T, dt_ens, save_at)[1].size), **ens}
     res["quadratures"] = quad_rows
     report(res)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / ("simulation_quick.json" if quick else "simulation.json")
-    path.write_text(json.dumps(res, indent=1) + "\n")
+    path = write_results("simulation", quick, res)
     print(f"\nwrote {path}")
     return res
 

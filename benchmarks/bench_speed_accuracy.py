@@ -97,7 +97,6 @@ import math
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import jax
 
@@ -105,11 +104,10 @@ jax.config.update("jax_enable_x64", True)  # user code: float64 available (state
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import describe, machine_info, wall_times  # noqa: E402
+from _common import describe, machine_info, wall_times, write_results  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
 SLOW_CALL_S = 0.25
 
 
@@ -390,11 +388,8 @@ def run(quick):
            "total_wall_s": total, "scenes": scenes_out, "rows": rows, "orders": orders,
            "checks": checks}
     report(res)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = "speed_accuracy_quick" if quick else "speed_accuracy"
-    path = RESULTS / f"{stem}.json"
-    path.write_text(json.dumps(res, indent=1) + "\n")
-    png = RESULTS / f"{stem}.png"
+    path = write_results("speed_accuracy", quick, res)
+    png = path.with_suffix(".png")
     pareto_plot(rows, png, info)
     print(f"\nwrote {path} and {png} (total {total:.0f} s)")
     return res
