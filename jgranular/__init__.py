@@ -8,9 +8,13 @@ effects (Perrin & Westdickenberg).
 from . import exact as exact
 from ._ensemble import batch_mesh as batch_mesh
 from ._ensemble import ensemble as ensemble
+from ._adhesion import Adhesion as Adhesion
+from ._forces import Force as Force
 from ._forces import FunctionForce as FunctionForce
 from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
+from ._lagrangian import Lagrangian as Lagrangian
+from ._memory import MemoryModel as MemoryModel
 from ._observables import EulerianFields as EulerianFields
 from ._observables import eulerian as eulerian
 from ._observables import momentum as momentum
@@ -20,7 +24,7 @@ from ._scene import Scene as Scene
 from ._scene import from_density as from_density
 from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks
-from ._simulate import Trajectory as Trajectory
+from ._trajectory import Trajectory as Trajectory
 from ._simulate import simulate as simulate
 from .inverse import FitResult as FitResult
 from .inverse import fit as fit

@@ -18,37 +18,70 @@ integrals of it: the velocity impulse ``dU = ∫ f ds`` and the position term
 
 from __future__ import annotations
 
-import math
+import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-__all__ = ["SwitchingForce", "FunctionForce", "ZeroForce", "QUADRATURES"]
+from ._checks import leaf_values, named_leaves, scalar_dtype, scalar_leaf
+
+__all__ = ["Force", "SwitchingForce", "FunctionForce", "ZeroForce", "QUADRATURES"]
 
 QUADRATURES = ("exact", "left", "midpoint")
 
 
-def _scalar_leaf(value, name, *, allow_inf):
-    if isinstance(value, jax.core.Tracer):
-        return value
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "fiu":
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    if arr.ndim == 0:
-        v = float(arr)
-        if math.isnan(v) or (math.isinf(v) and not allow_inf):
-            kind = "not NaN" if allow_inf else "finite"
-            raise ValueError(f"{name} must be {kind}, got {v}")
-    elif not np.all(np.isfinite(arr) | (allow_inf & ~np.isnan(arr))):
-        raise ValueError(f"{name} must be {'not NaN' if allow_inf else 'finite'}, got {arr}")
-    if isinstance(value, (float, int)):
-        return jnp.asarray(float(value))  # weakly typed: follows the scene's dtype
-    return jnp.asarray(value)
+class Force:
+    """The protocol every force follows (subclass it for a force of your own).
+
+    A force is a pytree whose leaves are its parameters (differentiable, vmappable) and:
+
+    - ``position_dependent``: False when f ignores x (lets the lagrangian model skip the
+      per-step projection);
+    - ``__call__(t, x)``: f at time t and positions x [n];
+    - ``step(t0, h, X, U_free, quadrature)``: the two integrals ``(dU, dZ)`` of a step
+      (module docstring);
+    - ``check(dtype, validate)``: raise ValueError/TypeError, naming the leaf, for leaves
+      that cannot work with a scene of ``dtype`` (``validate`` as in ``jg.simulate``).
+    """
+
+    position_dependent = True
+
+    def __call__(self, t, x):
+        raise NotImplementedError
+
+    def step(self, t0, h, X, U_free, quadrature):
+        raise NotImplementedError
+
+    def check(self, dtype, validate):
+        leaf_values(named_leaves(self, "force"), validate)
 
 
-@jax.tree_util.register_pytree_node_class
-class SwitchingForce:
+def _pytree(cls, data, meta=()):
+    """Register a frozen dataclass as a pytree with leaves ``data`` and static ``meta``.
+
+    Unflattening bypasses ``__init__`` (JAX rebuilds pytrees with tracers and sentinels).
+    """
+    def flatten(obj):
+        return tuple(getattr(obj, k) for k in data), tuple(getattr(obj, k) for k in meta)
+
+    def unflatten(aux, leaves):
+        obj = object.__new__(cls)
+        for k, v in zip(data + meta, tuple(leaves) + tuple(aux)):
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def flatten_with_keys(obj):
+        leaves, aux = flatten(obj)
+        return [(jax.tree_util.GetAttrKey(k), v) for k, v in zip(data, leaves)], aux
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SwitchingForce(Force):
     """The paper's force: compress until t*, then expand.
 
     f(t, x) = +α for x < x_switch and −α for x ≥ x_switch while t ≤ t*; reversed for t > t*.
@@ -59,16 +92,23 @@ class SwitchingForce:
 
     >>> import jgranular as jg
     >>> f = jg.SwitchingForce(alpha=0.5, t_star=1.0)
-    >>> f(0.5, jnp.array([-1.0, 1.0]))
-    Array([ 0.5, -0.5], dtype=float32)
+    >>> f(0.5, jnp.array([-1.0, 1.0])).tolist()
+    [0.5, -0.5]
     """
 
-    position_dependent = True
+    alpha: jax.Array
+    t_star: jax.Array
+    x_switch: jax.Array = 0.0
 
-    def __init__(self, alpha, t_star, x_switch=0.0):
-        self.alpha = _scalar_leaf(alpha, "alpha", allow_inf=False)
-        self.t_star = _scalar_leaf(t_star, "t_star", allow_inf=True)
-        self.x_switch = _scalar_leaf(x_switch, "x_switch", allow_inf=True)
+    def __post_init__(self):
+        for name, inf in (("alpha", False), ("t_star", True), ("x_switch", True)):
+            object.__setattr__(self, name, scalar_leaf(getattr(self, name), name, allow_inf=inf))
+
+    def check(self, dtype, validate):
+        leaves = [(f"force.{k}", getattr(self, k)) for k in ("alpha", "t_star", "x_switch")]
+        for name, v in leaves:
+            scalar_dtype(v, name, dtype)
+        leaf_values(leaves, validate, finite=("force.alpha",))
 
     def _side(self, x):
         return jnp.where(x < self.x_switch, 1.0, -1.0).astype(x.dtype)
@@ -88,21 +128,15 @@ class SwitchingForce:
         f = jnp.where(t <= self.t_star, a, -a)
         return h * f, (0.0 if quadrature == "left" else 0.5 * h * h) * f
 
-    def tree_flatten(self):
-        return (self.alpha, self.t_star, self.x_switch), None
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        obj = object.__new__(cls)
-        obj.alpha, obj.t_star, obj.x_switch = leaves
-        return obj
-
     def __repr__(self):
         return f"SwitchingForce(alpha={self.alpha}, t_star={self.t_star}, x_switch={self.x_switch})"
 
 
-@jax.tree_util.register_pytree_node_class
-class FunctionForce:
+_pytree(SwitchingForce, ("alpha", "t_star", "x_switch"))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FunctionForce(Force):
     """A force from any function ``fn(t, x, params) -> [n]`` (vectorised over particles).
 
     ``params`` is a pytree of leaves (differentiable, vmappable); ``fn`` is static. There is
@@ -111,16 +145,21 @@ class FunctionForce:
 
     >>> import jgranular as jg
     >>> trap = jg.FunctionForce(lambda t, x, p: -p["k"] * (x - p["c"]), {"k": 1.0, "c": 0.0})
-    >>> trap(0.0, jnp.array([1.0]))
-    Array([-1.], dtype=float32)
+    >>> trap(0.0, jnp.array([1.0])).tolist()
+    [-1.0]
     """
 
-    def __init__(self, fn, params=None, *, position_dependent=True):
-        if not callable(fn):
-            raise TypeError(f"fn must be callable fn(t, x, params), got {type(fn).__name__}")
-        self.fn = fn
-        self.params = params
-        self.position_dependent = bool(position_dependent)
+    fn: Callable
+    params: Any = None
+    position_dependent: bool = dataclasses.field(default=True, kw_only=True)
+
+    def __post_init__(self):
+        if not callable(self.fn):
+            raise TypeError(f"fn must be callable fn(t, x, params), got {type(self.fn).__name__}")
+        object.__setattr__(self, "position_dependent", bool(self.position_dependent))
+
+    def check(self, dtype, validate):
+        leaf_values(named_leaves(self.params, "force.params"), validate)
 
     def __call__(self, t, x):
         x = jnp.asarray(x)
@@ -132,24 +171,18 @@ class FunctionForce:
         f = self(t0 + 0.5 * h, X + 0.5 * h * U_free if self.position_dependent else X)
         return h * f, 0.5 * h * h * f
 
-    def tree_flatten(self):
-        return (self.params,), (self.fn, self.position_dependent)
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        obj = object.__new__(cls)
-        obj.fn, obj.position_dependent = aux
-        (obj.params,) = leaves
-        return obj
 
 
-@jax.tree_util.register_pytree_node_class
-class ZeroForce:
+_pytree(FunctionForce, ("params",), ("fn", "position_dependent"))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ZeroForce(Force):
     """No external force: pressureless sticky (or congested) free flight.
 
     >>> import jgranular as jg
-    >>> jg.ZeroForce()(0.0, jnp.ones(2))
-    Array([0., 0.], dtype=float32)
+    >>> jg.ZeroForce()(0.0, jnp.ones(2)).tolist()
+    [0.0, 0.0]
     """
 
     position_dependent = False
@@ -160,12 +193,8 @@ class ZeroForce:
     def step(self, t0, h, X, U_free, quadrature):
         return 0.0, 0.0
 
-    def tree_flatten(self):
-        return (), None
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        return cls()
-
     def __repr__(self):
         return "ZeroForce()"
+
+
+_pytree(ZeroForce, ())

@@ -188,7 +188,7 @@ def load_trajectory_npz(path):
     >>> back.X.shape, float(meta["alpha"])
     ((11, 20), 0.5)
     """
-    from ._simulate import Trajectory
+    from ._trajectory import Trajectory
 
     source = os.fspath(path)
     with open(source, "rb") as fh:  # FileNotFoundError etc. pass through as they are

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import integer, is_concrete, scene_arrays, scene_values
+
 __all__ = ["Scene", "two_blocks", "heterogeneous", "from_density"]
 
 
@@ -22,19 +24,6 @@ def _project(X0, m, rho_max):
 
 
 _project_jit = None
-
-
-def _is_weak(v):
-    """True for weakly typed values (Python numbers, jnp.asarray(1.0)): they follow the other
-    operand's dtype instead of promoting it."""
-    if isinstance(v, (int, float)) and not isinstance(v, bool):
-        return True
-    aval = getattr(v, "aval", None)
-    return bool(getattr(aval if aval is not None else v, "weak_type", False))
-
-
-def _is_concrete(*xs):
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 @jax.tree_util.register_pytree_node_class
@@ -68,11 +57,11 @@ class Scene:
     __slots__ = ("m", "X0", "U0", "rho_max")
 
     def __init__(self, m, X0, U0, rho_max=None, *, project=False):
-        if _is_concrete(m, X0, U0, rho_max):
-            m, X0, U0, rho_max = _checked_arrays(m, X0, U0, rho_max)
+        if is_concrete(m, X0, U0, rho_max):
+            m, X0, U0, rho_max = scene_arrays(m, X0, U0, rho_max)
             if project:
                 X0 = _project(X0, m, rho_max)
-            validate_scene_values(m, X0, U0, rho_max)
+            scene_values(m, X0, U0, rho_max)
         else:  # traced: no value checks, but the same arrays and the same projection
             m, X0, U0 = jnp.asarray(m), jnp.asarray(X0), jnp.asarray(U0)
             rho_max = None if rho_max is None else jnp.asarray(rho_max)
@@ -113,157 +102,6 @@ class Scene:
         return f"Scene(n={self.n}, dtype={self.dtype}, rho_max={rho})"
 
 
-def _checked_arrays(m, X0, U0, rho_max):
-    arrays = {"m": m, "X0": X0, "U0": U0}
-    if rho_max is not None:
-        arrays["rho_max"] = rho_max
-    np_arrays = {}
-    for name, value in arrays.items():
-        a = np.asarray(value)
-        if a.dtype.kind not in "fiu":
-            raise TypeError(f"Scene.{name} must be a real array, got dtype {a.dtype}")
-        np_arrays[name] = a
-    float_dtypes = {
-        np.dtype(v.dtype).name for v in arrays.values()
-        if hasattr(v, "dtype") and np.dtype(v.dtype).kind == "f"
-    }
-    if len(float_dtypes) > 1:
-        raise TypeError(f"Scene arrays have mixed dtypes {sorted(float_dtypes)}; cast them to one")
-    dtype = jnp.result_type(float_dtypes.pop()) if float_dtypes else jnp.result_type(float)
-    out = {k: jnp.asarray(v, dtype=dtype) for k, v in arrays.items()}
-    n = out["X0"].shape
-    if out["X0"].ndim != 1 or n[0] < 1:
-        raise ValueError(f"Scene.X0 must be a non-empty 1-D array, got shape {out['X0'].shape}")
-    for name in ("m", "U0"):
-        if out[name].shape != n:
-            raise ValueError(f"Scene.{name} must have the shape of X0 {n}, got {out[name].shape}")
-    if "rho_max" in out and out["rho_max"].shape not in ((), n):
-        raise ValueError(
-            f"Scene.rho_max must be a scalar or have the shape of X0 {n}, "
-            f"got {out['rho_max'].shape}"
-        )
-    return out["m"], out["X0"], out["U0"], out.get("rho_max")
-
-
-def spacing_slack(X0, m, rho_max):
-    """(X_{i+1} − X_i) − (minimal spacing), and the round-off tolerance for it. numpy, [n−1]."""
-    X = np.asarray(X0, np.float64)
-    w = np.asarray(m, np.float64) / (1.0 if rho_max is None else np.asarray(rho_max, np.float64))
-    w = np.broadcast_to(w, X.shape)
-    slack = np.diff(X) - 0.5 * (w[1:] + w[:-1])
-    eps = np.finfo(np.asarray(X0).dtype).eps
-    scale = np.max(np.abs(X), initial=0.0) + np.sum(w[np.isfinite(w)])
-    return slack, 64 * eps * max(scale, 1e-300)
-
-
-def validate_scene_values(m, X0, U0, rho_max):
-    """Eager checks on concrete arrays; raises ValueError naming the field and the value."""
-    for name, a in (("m", m), ("X0", X0), ("U0", U0)):
-        a = np.asarray(a)
-        bad = ~np.isfinite(a)
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise ValueError(f"Scene.{name} must be finite; {name}[{i}] = {a[i]}")
-    mm = np.asarray(m)
-    if (mm <= 0).any():
-        i = int(np.argmax(mm <= 0))
-        raise ValueError(f"Scene.m must be positive; m[{i}] = {mm[i]}")
-    if rho_max is not None:
-        r = np.asarray(rho_max)
-        if np.isnan(r).any() or (r <= 0).any():
-            i = int(np.argmax(np.isnan(r) | (r <= 0))) if r.ndim else 0
-            v = r.reshape(-1)[i]
-            raise ValueError(f"Scene.rho_max must be positive (inf allowed); rho_max[{i}] = {v}")
-    X = np.asarray(X0)
-    if X.size > 1:
-        d = np.diff(X)
-        if (d < 0).any():
-            i = int(np.argmax(d < 0))
-            raise ValueError(
-                f"Scene.X0 must be sorted; X0[{i}] = {X[i]} > X0[{i + 1}] = {X[i + 1]}"
-            )
-        slack, tol = spacing_slack(X0, m, rho_max)
-        if (slack < -tol).any():
-            i = int(np.argmin(slack))
-            raise ValueError(
-                f"Scene.X0 violates the maximal density: particles {i} and {i + 1} are "
-                f"{d[i]:.6g} apart, less than the compressed spacing {d[i] - slack[i]:.6g} "
-                "(initial density above rho_max); pass project=True to project X0 onto the "
-                "admissible set first"
-            )
-
-
-def check_scene_structure(scene):
-    """Dtype and shape checks that need no values, so they hold for traced scenes too.
-
-    A Scene rebuilt by ``jax.tree_util`` (``tree_map``, ``tree_unflatten``) skips
-    ``__init__``; without these checks a float32 ``m`` beside a float64 ``X0`` reports a
-    false density violation and a wrong shape fails deep inside the scan.
-    """
-    fields = [("m", scene.m), ("X0", scene.X0), ("U0", scene.U0)]
-    if scene.rho_max is not None:
-        fields.append(("rho_max", scene.rho_max))
-    dtypes = {}
-    for name, v in fields:
-        if name == "rho_max" and isinstance(v, (int, float)) and not isinstance(v, bool):
-            continue  # a Python number: weakly typed, follows the scene
-        if not hasattr(v, "dtype") or not hasattr(v, "shape"):
-            raise TypeError(f"Scene.{name} must be an array, got {type(v).__name__}")
-        if not jnp.issubdtype(v.dtype, jnp.floating):
-            raise TypeError(f"Scene.{name} must be a float array, got dtype {v.dtype}")
-        if not (name == "rho_max" and _is_weak(v)):
-            dtypes[name] = np.dtype(v.dtype)
-    if len(set(dtypes.values())) > 1:
-        found = ", ".join(f"{k}: {v.name}" for k, v in dtypes.items())
-        raise TypeError(f"Scene arrays have mixed dtypes ({found}); cast them to one")
-    shape = np.shape(scene.X0)
-    if len(shape) != 1 or shape[0] < 1:
-        raise ValueError(f"Scene.X0 must be a non-empty 1-D array, got shape {shape}")
-    for name in ("m", "U0"):
-        got = np.shape(getattr(scene, name))
-        if got != shape:
-            raise ValueError(f"Scene.{name} must have the shape of X0 {shape}, got {got}")
-    if scene.rho_max is not None and np.shape(scene.rho_max) not in ((), shape):
-        raise ValueError(
-            f"Scene.rho_max must be a scalar or have the shape of X0 {shape}, "
-            f"got {np.shape(scene.rho_max)}"
-        )
-
-
-def checkify_scene_values(m, X0, U0, rho_max):
-    """The checks of :func:`validate_scene_values` as ``jax.experimental.checkify`` checks,
-    for traced scenes (the caller must functionalize them with ``checkify.checkify``)."""
-    from jax.experimental import checkify
-
-    for name, a in (("m", m), ("X0", X0), ("U0", U0)):
-        bad = ~jnp.isfinite(a)
-        i = jnp.argmax(bad)
-        checkify.check(~jnp.any(bad), f"Scene.{name} must be finite; {name}[{{}}] = {{}}", i, a[i])
-    i = jnp.argmin(m)
-    checkify.check(jnp.all(m > 0), "Scene.m must be positive; m[{}] = {}", i, m[i])
-    if rho_max is not None:
-        r = jnp.reshape(rho_max, (-1,))
-        bad = jnp.isnan(r) | (r <= 0)
-        i = jnp.argmax(bad)
-        checkify.check(~jnp.any(bad), "Scene.rho_max must be positive (inf allowed); "
-                       "rho_max[{}] = {}", i, r[i])
-    if X0.shape[-1] > 1:
-        d = jnp.diff(X0)
-        i = jnp.argmin(d)
-        checkify.check(jnp.all(d >= 0), "Scene.X0 must be sorted; X0[{}] = {} > X0[{}] = {}",
-                       i, X0[i], i + 1, X0[i + 1])
-        w = jnp.broadcast_to(m if rho_max is None else m / rho_max, X0.shape)
-        slack = d - 0.5 * (w[1:] + w[:-1])
-        finite_w = jnp.where(jnp.isfinite(w), w, jnp.zeros_like(w))
-        scale = jnp.max(jnp.abs(X0)) + jnp.sum(finite_w)
-        tol = 64 * jnp.finfo(X0.dtype).eps * jnp.maximum(scale, jnp.finfo(X0.dtype).tiny)
-        i = jnp.argmin(slack)
-        checkify.check(jnp.all(slack >= -tol),
-                       "Scene.X0 violates the maximal density: particles {} and {} are {} apart, "
-                       "less than the compressed spacing {} (initial density above rho_max)",
-                       i, i + 1, d[i], d[i] - slack[i])
-
-
 def _default_dtype(dtype):
     return jnp.result_type(float) if dtype is None else jnp.dtype(dtype)
 
@@ -288,7 +126,7 @@ def two_blocks(n=2000, lengths=(1.0, 1.0), gap=0.2048, density=1.0, *, rho_max=N
     >>> jg.two_blocks(200).n
     200
     """
-    n = _check_int(n, "n", minimum=2)
+    n = integer(n, "n", minimum=2)
     L1, L2 = (float(v) for v in lengths)
     for name, v in (("lengths", L1), ("lengths", L2), ("density", density)):
         if not (math.isfinite(v) and v > 0):
@@ -304,14 +142,6 @@ def two_blocks(n=2000, lengths=(1.0, 1.0), gap=0.2048, density=1.0, *, rho_max=N
     dt = _default_dtype(dtype)
     rho = None if rho_max is None else jnp.asarray(rho_max, dt)
     return Scene(jnp.asarray(m, dt), jnp.asarray(X0, dt), jnp.zeros(n, dt), rho)
-
-
-def _check_int(n, name, minimum=1):
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {n!r}")
-    if n < minimum:
-        raise ValueError(f"{name} must be at least {minimum}, got {n}")
-    return int(n)
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
@@ -379,7 +209,7 @@ def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None, project
     >>> float(s.m[0])
     0.05
     """
-    n = _check_int(n, "n")
+    n = integer(n, "n")
     a, b = (float(v) for v in support)
     if not (math.isfinite(a) and math.isfinite(b) and a < b):
         raise ValueError(f"support must be a finite interval (a, b) with a < b, got {support}")

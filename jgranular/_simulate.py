@@ -1,8 +1,14 @@
-"""The stepper: free flight, then isotonic projection, in one jit-compiled ``lax.scan``."""
+"""The driver: one generic jit-compiled ``lax.scan`` over the time grid for every memory model.
+
+The driver owns the time grid, the saved frames, the chunked rematerialisation and the
+progress reports; what a step does is the memory model's (``_memory.py``). The grid is data:
+its arrays are padded to a bucketed capacity (padding steps have h = 0 and save nothing, and
+whole padding chunks are skipped by a ``lax.cond``), so changing ``dt``, ``t_final`` or
+``save_at`` at a fixed scene shape reuses the compiled program.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 from functools import partial
@@ -12,57 +18,25 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _observables as obs
-from ._forces import QUADRATURES, SwitchingForce
-from ._projection import compressed_map, isotonic_with_pools
-from ._scene import (
-    Scene,
-    _is_weak,
-    check_scene_structure,
-    checkify_scene_values,
-    validate_scene_values,
-)
+from . import _checks as checks
+from . import _memory as mem
+from ._forces import QUADRATURES
+from ._models import MEMORIES, as_memory
+from ._scene import Scene
+from ._trajectory import Trajectory
 
-__all__ = ["Trajectory", "simulate", "MEMORIES", "OUTPUTS", "VALIDATIONS"]
+__all__ = ["Trajectory", "simulate", "time_grid", "MEMORIES", "OUTPUTS", "VALIDATIONS"]
 
-MEMORIES = ("adhesion", "lagrangian")
 OUTPUTS = ("X", "U", "U_free", "Gamma")
-VALIDATIONS = ("eager", "checkify", "none")
+VALIDATIONS = checks.VALIDATIONS
 # one call's host-side plan: more steps than this would need GBs before the scan even starts
 MAX_STEPS = 10**8
 # saved values per field ([T, n]); beyond this, XLA buffers need 64-bit indexing and tens of GB
 MAX_SAVED = 2**31 - 1
-
-
-@partial(jax.tree_util.register_dataclass, data_fields=["t", "X", "U", "U_free", "Gamma"],
-         meta_fields=[])
-@dataclasses.dataclass(frozen=True)
-class Trajectory:
-    """Saved frames of a simulation (a pytree).
-
-    Attributes:
-      t: save times [T] (t[0] = 0).
-      X: positions [T, n].
-      U: velocities [T, n] (right limits: the velocity just after t).
-      U_free: free velocities U0 + ∫ f ds [T, n].
-      Gamma: adhesion potential at the right cell edges [T, n]; 0 off congested pools.
-
-    Fields not asked for through ``simulate(..., outputs=...)`` are None.
-    """
-
-    t: jax.Array
-    X: jax.Array | None
-    U: jax.Array | None
-    U_free: jax.Array | None
-    Gamma: jax.Array | None
-
-    def at(self, t):
-        """The frame index saved at time ``t`` (must be a save time, to 1e-9 relative)."""
-        times = np.asarray(self.t)
-        k = int(np.argmin(np.abs(times - t)))
-        if abs(times[k] - t) > 1e-9 * max(1.0, abs(t)):
-            raise ValueError(f"t = {t} is not a save time; saved: {times}")
-        return k
+# steps per chunk without checkpointing (the padding of the last chunk is at most this − 1)
+CHUNK = 8
+# a compiled capacity is reused for grids up to this many times smaller (see _layout)
+REUSE = 8
 
 
 def time_grid(t_final, dt, save_at):
@@ -100,73 +74,8 @@ def time_grid(t_final, dt, save_at):
     return save, starts, ends - starts, slots
 
 
-def _check_number(value, name):
-    if isinstance(value, jax.core.Tracer):
-        raise TypeError(f"{name} must be a concrete number (it fixes the time grid), got a tracer")
-    if isinstance(value, (bool, str, bytes)) or np.dtype(getattr(value, "dtype", float)) == bool:
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    if np.ndim(value) != 0:
-        raise TypeError(f"{name} must be a scalar, got shape {np.shape(value)}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a real number, got {value!r}") from None
-    return v
-
-
-def _force_leaves(force):
-    """(name, leaf) pairs of a force pytree, named as the user wrote them."""
-    if isinstance(force, SwitchingForce):
-        return [(f"force.{k}", getattr(force, k)) for k in ("alpha", "t_star", "x_switch")]
-    base = "force.params" if hasattr(force, "params") else "force"
-    tree = force.params if hasattr(force, "params") else force
-    return [(base + jax.tree_util.keystr(path), leaf)
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
-
-
-def _check_force(force, dtype, validate):
-    """Shapes and dtypes of a SwitchingForce (static), then NaN (and α = ±inf) in any leaf."""
-    leaves = _force_leaves(force)
-    if isinstance(force, SwitchingForce):
-        for name, v in leaves:
-            if np.ndim(v) != 0:
-                raise ValueError(f"{name} must be a scalar, got shape {np.shape(v)}")
-            vdt = jnp.result_type(v)
-            if not (jnp.issubdtype(vdt, jnp.floating) or jnp.issubdtype(vdt, jnp.integer)):
-                raise TypeError(f"{name} must be a real number, got dtype {vdt}")
-            if (jnp.issubdtype(vdt, jnp.floating) and not _is_weak(v)
-                    and vdt != dtype):
-                raise TypeError(
-                    f"{name} has dtype {np.dtype(vdt).name} but the scene is "
-                    f"{np.dtype(dtype).name}; cast one of them (or pass a Python float, "
-                    "which follows the scene)"
-                )
-    if validate == "none":
-        return
-    for name, v in leaves:
-        if not hasattr(v, "dtype") and not isinstance(v, (int, float)):
-            continue
-        if isinstance(v, jax.core.Tracer):
-            if validate == "checkify" and jnp.issubdtype(v.dtype, jnp.floating):
-                from jax.experimental import checkify
-
-                alpha = name == "force.alpha"
-                ok = jnp.all(jnp.isfinite(v)) if alpha else ~jnp.any(jnp.isnan(v))
-                kind = "finite" if alpha else "not NaN"
-                checkify.check(ok, f"{name} must be {kind}, got {{}}", v)
-            continue
-        a = np.asarray(v)
-        if a.dtype.kind != "f":
-            continue
-        if np.isnan(a).any() or (name == "force.alpha" and not np.isfinite(a).all()):
-            kind = "finite" if name == "force.alpha" else "not NaN"
-            raise ValueError(f"{name} must be {kind}, got {a if a.ndim else float(a)}")
-
-
-def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
-                validate="eager"):
-    if validate not in VALIDATIONS:
-        raise ValueError(f"validate must be one of {VALIDATIONS}, got {validate!r}")
+def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs, validate):
+    checks.choice(validate, "validate", VALIDATIONS)
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be a jgranular.Scene, got {type(scene).__name__}")
     if not callable(getattr(force, "step", None)):
@@ -174,122 +83,97 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
             f"force must be a jgranular force (SwitchingForce, FunctionForce, ZeroForce), "
             f"got {type(force).__name__}"
         )
-    t_final = _check_number(t_final, "t_final")
-    dt = _check_number(dt, "dt")
+    t_final = checks.real_number(t_final, "t_final")
+    dt = checks.real_number(dt, "dt")
     if not (math.isfinite(t_final) and t_final >= 0):
         raise ValueError(f"t_final must be finite and >= 0, got {t_final}")
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
-    if memory not in MEMORIES:
-        raise ValueError(f"memory must be one of {MEMORIES}, got {memory!r}")
-    if quadrature not in QUADRATURES:
-        raise ValueError(f"quadrature must be one of {QUADRATURES}, got {quadrature!r}")
-    if isinstance(outputs, str):
-        outputs = (outputs,)
-    outputs = tuple(outputs)
-    unknown = [o for o in outputs if o not in OUTPUTS]
-    if unknown or not outputs:
+    model = as_memory(memory)
+    checks.choice(quadrature, "quadrature", QUADRATURES)
+    outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    if not outputs or any(o not in OUTPUTS for o in outputs):
         raise ValueError(f"outputs must be a non-empty subset of {OUTPUTS}, got {outputs!r}")
-    if save_at is not None:
-        if isinstance(save_at, jax.core.Tracer):
-            raise TypeError("save_at must be concrete (it fixes the time grid), got a tracer")
-        if isinstance(save_at, (str, bytes)):
-            raise TypeError(f"save_at must be a sequence of times, got {save_at!r}")
-        try:
-            arr = np.atleast_1d(np.asarray(save_at, dtype=np.float64))
-        except (TypeError, ValueError):
-            raise TypeError(f"save_at must be a sequence of real times, got {save_at!r}") from None
-        if arr.ndim != 1 or arr.size == 0:
-            raise ValueError(f"save_at must be a non-empty 1-D sequence of times, got {save_at!r}")
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"save_at must be finite, got {arr}")
-        if np.any(np.diff(arr) <= 0):
-            raise ValueError(f"save_at must be strictly increasing, got {arr}")
-        if arr[0] < 0 or arr[-1] > t_final * (1 + 1e-12):
-            raise ValueError(f"save_at must lie in [0, t_final = {t_final}], got {arr}")
-        save_at = np.minimum(arr, t_final)
+    save_at = checks.save_times(save_at, t_final)
     steps = t_final / dt + (0 if save_at is None else save_at.size)
     if steps > MAX_STEPS:
         raise ValueError(
             f"t_final / dt = {t_final:g} / {dt:g} asks for {steps:.3g} steps, more than "
             f"{MAX_STEPS:.0e} in one call; use a larger dt"
         )
-    check_scene_structure(scene)
+    checks.scene_structure(scene)
     frames = (math.ceil(t_final / dt) + 1) if save_at is None else save_at.size + 1
     if frames * scene.n > MAX_SAVED:
         raise ValueError(
             f"saving {frames} frames of {scene.n} particles is {frames * scene.n:.3g} values per "
             f"field, more than {MAX_SAVED:.3g}; pass save_at= with fewer times"
         )
-    _check_force(force, scene.dtype, validate)
-    leaves = jax.tree_util.tree_leaves(scene)
+    getattr(force, "check", lambda dtype, validate: None)(scene.dtype, validate)
+    model.check(scene.dtype, validate)
     if validate != "none":
-        if all(not isinstance(x, jax.core.Tracer) for x in leaves):
-            validate_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
+        arrays = (scene.m, scene.X0, scene.U0, scene.rho_max)
+        if checks.is_concrete(*arrays):
+            checks.scene_values(*arrays)
         elif validate == "checkify":
-            checkify_scene_values(scene.m, scene.X0, scene.U0, scene.rho_max)
-    return t_final, dt, save_at, outputs
+            checks.scene_values(*arrays, traced=True)
+    return model, t_final, dt, save_at, outputs
 
 
 def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quadrature="exact",
              outputs=OUTPUTS, checkpoint=None, progress=False, validate="eager"):
-    """Simulate the granular flow with memory effects.
+    """Simulate the granular flow from ``scene`` under ``force`` up to ``t_final``.
 
-    One step from t_n to t_{n+1} = t_n + h: free flight with f frozen at X_n, then the
-    mass-weighted projection onto K̃ (ρ ≤ ρ*):
+    Each step from t_n to t_n + h integrates the free flight with f frozen at X_n (the
+    ``quadrature``), then lets the memory model bring the state back to ρ ≤ ρ*:
 
-    - ``memory="adhesion"`` (default; the paper's printed four-phase solution):
-      ``X^{n+1} = P(X^n + ∫ U_free ds)``, U = tangent-cone projection of U_free, Γ ≤ 0.
-    - ``memory="lagrangian"`` (the paper's definition ``X_t = P(X0 + ∫_0^t U_free ds)``):
-      the free path is projected as a whole; U = pool mean of U_free, and Γ may be > 0.
+    - ``"adhesion"`` (default): X^{n+1} = P(X^n + ∫ U_free ds); U is the tangent-cone
+      projection of U_free and Γ ≤ 0 (the paper's printed four-phase solution).
+    - ``"lagrangian"``: X_t = P(X0 + ∫_0^t U_free ds), the paper's definition; U is the pool
+      mean of U_free and Γ may be > 0.
 
-    ``U_free^{n+1} = U_free^n + ∫ f(s, X_n) ds`` in both. See ``jgranular._forces`` for the
-    quadratures: ``"exact"`` is exact in time for piecewise-constant forces (it makes the
-    equal two-block scene exact to round-off and gives the true ∂X/∂t*), ``"left"`` is the
-    paper's first-order rule (its ∂X/∂t* is identically 0), ``"midpoint"`` is second order.
+    ``U_free^{n+1} = U_free^n + ∫ f(s, X_n) ds`` in every model; ``docs/model.md`` derives
+    the scheme and lists the exact solutions it reproduces. Save times are landed on exactly:
+    each interval between two save times is cut into equal steps no longer than ``dt``.
 
-    Save times are landed on exactly: each interval between two save times is cut into equal
-    steps no longer than ``dt``.
+    Initial data: ``U_free`` starts at ``scene.U0``; ``U`` at t = 0 is its projection onto
+    the tangent cone at X0, and ``Gamma`` at t = 0 is Γ_0 = Σ m (U(0) − U0), so an
+    inadmissible U0 (compressing a congested zone) is remembered. To forget it, start from
+    the projected velocity: ``scene.replace(U0=simulate(scene, force, 0.0, 1.0).U[0])``.
 
-    Initial data: ``U_free`` starts at ``scene.U0`` as given (the paper's Ū_free(0) = ū);
-    ``U`` at t = 0 is its projection onto the tangent cone at X0 (non-decreasing on each
-    congested zone), and ``Gamma`` at t = 0 is the initial adhesion potential
-    Γ_0 = Σ m (U(0) − U0) of the paper's remark on initial data. An inadmissible U0
-    (compressing a congested zone) is therefore remembered: the zone stays stuck until the
-    force has undone it. To forget it instead, start from the projected velocity:
-    ``scene.replace(U0=simulate(scene, force, 0.0, 1.0).U[0])``.
-
-    The whole run is one jit-compiled ``lax.scan`` (compiled once per shape and option set).
-    Differentiable with ``jax.grad``/``jax.vjp`` and ``jax.jvp``/``jax.jacfwd`` w.r.t.
-    ``scene.X0``, ``scene.U0`` and the force's leaves; ``jax.vmap`` over scenes or forces works.
+    The run is one jit-compiled ``lax.scan``; its time grid is data, so a new ``dt``,
+    ``t_final`` or ``save_at`` at the same scene shape and options reuses the compiled
+    program. Differentiable with ``jax.grad``/``jax.vjp`` and ``jax.jvp``/``jax.jacfwd``
+    w.r.t. the scene's ``X0``, ``U0`` and the leaves of the force and the memory model;
+    ``jax.vmap`` over scenes, forces or models works.
 
     Args:
       scene: the initial state (:class:`Scene`).
-      force: a force pytree (:class:`SwitchingForce`, :class:`FunctionForce`, :class:`ZeroForce`).
+      force: a force pytree (:class:`SwitchingForce`, :class:`FunctionForce`,
+        :class:`ZeroForce`, or any :class:`jgranular.Force`).
       t_final: final time (≥ 0).
       dt: largest time step (> 0).
       save_at: increasing save times in [0, t_final]; t = 0 is always saved. None: every step.
-      memory: "adhesion" or "lagrangian".
-      quadrature: "exact", "left" or "midpoint".
-      outputs: the fields to compute; others come back None (a run for X only skips the U and
-        Γ work).
-      checkpoint: memory of reverse-mode gradients. None: store every step (fastest, memory
-        O(K·n) for K steps). True: nested scans with ``jax.checkpoint`` over chunks of
-        ~sqrt(K) steps (memory O(sqrt(K)·n), one extra forward pass). An int: that chunk size.
-        Forward results are identical either way.
-      progress: print the step count to stderr about 20 times during the run (off by default;
-        ~20 host callbacks, about 10 ms in all: measured −0.5 % on a 1 s run of 30 000 steps).
-      validate: value checks on the scene and the force (finite, m > 0, ρ* > 0, X0 sorted and
-        admissible, no NaN in force leaves). ``"eager"`` (default): on concrete inputs, with a
-        ValueError naming the field and the value; traced inputs (inside ``jit``/``vmap``/
-        ``grad``) pass unchecked. ``"checkify"``: the same, plus, for traced inputs,
-        ``jax.experimental.checkify`` checks; the caller must then functionalize the call,
-        ``err, traj = checkify.checkify(jax.jit(run))(scene); err.throw()``; under a plain
-        ``vmap`` (no ``jit`` around it) they raise at once. ``"none"``: skip the value checks
-        (argument, dtype and shape checks always run, traced or not: they guard the trace).
+      memory: a registered name (``"adhesion"``, ``"lagrangian"``) or a memory-model
+        instance.
+      quadrature: ``"exact"``, ``"left"`` or ``"midpoint"`` (``jgranular._forces``).
+      outputs: the fields to compute; the others come back None (a run for X only skips the
+        U and Γ work).
+      checkpoint: memory of reverse-mode gradients. None: store every step. True: chunks of
+        about sqrt(K) steps under ``jax.checkpoint`` (memory O(sqrt(K)·n), one extra forward
+        pass). An int: that chunk size. Forward results are identical either way.
+      progress: print the step count to stderr about 20 times during the run.
+      validate: value checks on the scene and the parameters. ``"eager"`` (default): on
+        concrete inputs, a ValueError naming the field and the value; traced inputs pass
+        unchecked. ``"checkify"``: the same, plus ``jax.experimental.checkify`` checks for
+        traced inputs (functionalize the call: ``err, out = checkify.checkify(jax.jit(run))
+        (...); err.throw()``). ``"none"``: skip the value checks (argument, dtype and shape
+        checks always run).
 
     Returns:
       :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n].
+
+    Raises:
+      ValueError, TypeError: a bad argument, named, before anything is compiled.
 
     >>> import jgranular as jg
     >>> scene = jg.two_blocks(200)
@@ -297,62 +181,100 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
     >>> traj.X.shape
     (3, 200)
     """
-    t_final, dt, save_at, outputs = _check_args(scene, force, t_final, dt, save_at, memory,
-                                                quadrature, outputs, validate)
+    model, t_final, dt, save_at, outputs = _check_args(
+        scene, force, t_final, dt, save_at, memory, quadrature, outputs, validate)
     save, t0, h, slot = time_grid(t_final, dt, save_at)
-    dtype = scene.dtype
-    # Step sizes as differences of the grid rounded to the working dtype, so that t0 + h is
-    # exactly the next step's t0 (Sterbenz). Casting h separately broke that in float32, and
-    # the switching force's kinks at a grid-aligned t* were then counted twice (or not at all):
-    # ∂X/∂t* came out 0.5× or 1.5× the true value.
-    t0_d = jnp.asarray(t0, dtype)
-    h_d = jnp.asarray(np.append(t0[1:], save[-1]), dtype) - t0_d if len(t0) else t0_d
-    plan = (jnp.asarray(save, dtype), t0_d, h_d, jnp.asarray(slot, jnp.int32))
-    K = len(t0)
+    every_step = save_at is None
+    K, T = len(t0), len(save)
+    chunk, n_chunks, T_cap, remat = _layout(
+        K, T, every_step, checkpoint,
+        key=(jax.tree_util.tree_structure((scene, force, model)), scene.n, str(scene.dtype),
+             quadrature, outputs, bool(progress), every_step, checkpoint is True))
+    plan = _plan(save, t0, h, slot, scene.dtype, chunk, n_chunks, T_cap)
+    traj = _run(scene, force, model, plan, quadrature=quadrature, outputs=outputs,
+                chunk=chunk, remat=remat, progress=bool(progress), every_step=every_step)
+    return jax.tree_util.tree_map(lambda a: a[:T], traj)
+
+
+_CAPACITY = {}  # capacities (steps, frames) compiled per call structure, for reuse
+
+
+def _bucket(k):
+    return 1 << max(0, math.ceil(math.log2(max(k, 1))))
+
+
+def _layout(K, T, every_step, checkpoint, key):
+    """(chunk, chunks, frame capacity, remat) of the padded grid for K steps and T frames.
+
+    Step and frame counts are rounded up to powers of two, and a capacity compiled before for
+    the same call structure is reused while it is at most ``REUSE`` times the need (every-step
+    runs, whose saved frames grow with the capacity, only reuse their own bucket). Padding
+    costs one skipped ``lax.cond`` per chunk forward, but a gradient without checkpointing
+    stores residuals for the whole capacity.
+    """
     if checkpoint is None or checkpoint is False:
-        chunk, remat = 1, False
+        fixed, remat = None, False
     elif checkpoint is True:
-        chunk, remat = max(1, math.isqrt(max(K, 1))), True
-    elif isinstance(checkpoint, (int, np.integer)) and checkpoint >= 1:
-        chunk, remat = int(checkpoint), True
+        fixed, remat = None, True
+    elif isinstance(checkpoint, (int, np.integer)) and not isinstance(checkpoint, bool) \
+            and checkpoint >= 1:
+        fixed, remat = int(checkpoint), True
+        key = key + (fixed,)
     else:
         raise ValueError(f"checkpoint must be None, True or a positive int, got {checkpoint!r}")
-    return _simulate(scene, force, plan, memory=memory, quadrature=quadrature, outputs=outputs,
-                     chunk=min(chunk, max(K, 1)), remat=remat, progress=bool(progress))
+    steps = _bucket(K if fixed is None else -(-K // fixed) * fixed)
+    frames = _bucket(T)
+    reuse = 1 if every_step else REUSE
+    seen = _CAPACITY.setdefault(key, [])
+    fits = [(s, f) for s, f in seen if steps <= s <= reuse * steps and frames <= f <= REUSE * frames]
+    if fits:
+        steps, frames = min(fits)
+    else:
+        seen.append((steps, frames))
+    if fixed is not None:
+        chunk = fixed
+    elif remat:
+        chunk = 1 << (max(0, math.ceil(math.log2(steps))) + 1) // 2  # ≈ sqrt(steps)
+    else:
+        chunk = min(CHUNK, steps)
+    n_chunks = -(-steps // chunk)
+    if every_step:  # one frame per step, straight out of the scan
+        frames = n_chunks * chunk + 1
+    return chunk, n_chunks, frames, remat
 
 
-@partial(jax.jit, static_argnames=("memory", "quadrature", "outputs", "chunk", "remat",
-                                   "progress"))
-def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat=False,
-              progress=False):
-    save, t0s, hs, slots = plan
-    m, X0, U0, rho_max = scene.m, scene.X0, scene.U0, scene.rho_max
-    T, K = save.shape[0], t0s.shape[0]
-    Xt = compressed_map(m, rho_max)
-    S0 = X0 - Xt
-    # lagrangian memory with a force blind to positions: the free path needs no projection,
-    # so accumulate it and project only the saved frames
-    direct = memory == "lagrangian" and not force.position_dependent
-    keep_U = any(k in outputs for k in ("U", "U_free", "Gamma"))
-    keep_pools = any(k in outputs for k in ("U", "Gamma")) and not direct
+def _plan(save, t0, h, slot, dtype, chunk, n_chunks, T_cap):
+    """The padded grid as arrays: (save [T_cap], t0 [C·chunk], h, slot, active chunks)."""
+    K, T = len(t0), len(save)
+    cap = chunk * n_chunks
+    # step sizes as differences of the grid rounded to the working dtype, so that t0 + h is
+    # exactly the next step's t0 (a kink of the force at a grid time is counted once)
+    ends = np.append(t0[1:], save[-1]) if K else np.zeros(0)
+    t0_d = jnp.asarray(t0, dtype)
+    h_d = jnp.asarray(ends, dtype) - t0_d
+    pad = cap - K
+    t0_p = jnp.concatenate([t0_d, jnp.full((pad,), save[-1], dtype)])
+    h_p = jnp.concatenate([h_d, jnp.zeros((pad,), dtype)])
+    # steps that end on no save time write to distinct out-of-range rows (dropped)
+    slots = np.where(slot >= T, T_cap + np.arange(K), slot) if K else np.zeros(0, np.int64)
+    slots = np.concatenate([slots, T_cap + np.arange(K, cap)]).astype(np.int32)
+    save_p = np.concatenate([save, np.full(T_cap - T, save[-1])])
+    return (jnp.asarray(save_p, dtype), t0_p, h_p, jnp.asarray(slots),
+            jnp.asarray(-(-K // chunk), jnp.int32), jnp.asarray(K, jnp.int32))
+
+
+@partial(jax.jit, static_argnames=("quadrature", "outputs", "chunk", "remat", "progress",
+                                   "every_step"))
+def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progress,
+         every_step):
+    save, t0s, hs, slots, n_active, K = plan
+    sys_ = mem.system(scene)
+    S0 = scene.X0 - sys_.Xt
+    state0, frame0 = model.init(sys_, force, S0, scene.U0, outputs)
 
     def step(state, xs):
-        S, S_free, U_free = state  # S_free (the free path) only for memory="lagrangian"
         t0, h = xs
-        dU, dZ = force.step(t0, h, S + Xt, U_free, quadrature)
-        if memory == "adhesion":
-            Z = S + h * U_free + dZ
-        else:
-            S_free = S_free + h * U_free + dZ
-            Z = S_free
-        starts = None
-        if direct:
-            S = S_free
-        else:
-            S, ids = isotonic_with_pools(Z, m)
-            starts = obs.starts_from_ids(ids) if keep_pools else None
-        U_free = U_free + dU
-        return (S, S_free, U_free), (S, U_free if keep_U else None, starts)
+        return model.step(sys_, state, t0, h, force, quadrature, outputs)
 
     def run_chunk(state, xs):
         return lax.scan(step, state, xs)
@@ -360,75 +282,47 @@ def _simulate(scene, force, plan, *, memory, quadrature, outputs, chunk=1, remat
     if remat:
         run_chunk = jax.checkpoint(run_chunk)
 
-    # every step saved (T = K + 1): frames come straight out of the scan; otherwise they are
-    # written into [T, n] buffers, the rows of steps that end on no save time (slot T) dropped
-    every_step = T == K + 1
+    def skip_chunk(state, xs):
+        shapes = jax.eval_shape(run_chunk, state, xs)[1]
+        return state, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
     def outer(carry, xs):
         state, frames = carry
         index, t0c, hc, slotc = xs
-        state, new = run_chunk(state, (t0c, hc))
+        state, new = lax.cond(index < n_active, run_chunk, skip_chunk, state, (t0c, hc))
         if not every_step:
-            frames = jax.tree_util.tree_map(lambda f, v: f.at[slotc].set(v, mode="drop"),
-                                            frames, new)
+            frames = jax.tree_util.tree_map(
+                lambda f, v: f.at[slotc].set(v, mode="drop", unique_indices=True), frames, new)
         if progress:
-            # a cond on the (never batched) chunk index: ~20 host callbacks per run, also
-            # under vmap, and no change to the step structure
-            every = max(1, (K // chunk) // 20)
-            lax.cond((index + 1) % every == 0,
+            every = jnp.maximum(1, (n_active + 19) // 20)
+            lax.cond((((index + 1) % every == 0) & (index < n_active)) | (index == n_active - 1),
                      lambda: jax.debug.callback(_report_progress, index, t0c[-1] + hc[-1], K,
                                                 chunk),
                      lambda: None)
         return (state, frames), (new if every_step else None)
 
-    starts0 = obs.contact_starts(S0, m, rho_max)
-    first = (S0, U0 if keep_U else None, starts0 if keep_pools else None)
+    n_chunks = t0s.shape[0] // chunk
+    xs = (jnp.arange(n_chunks),) + tuple(a.reshape(n_chunks, chunk) for a in (t0s, hs, slots))
     if every_step:
-        frames = None
+        (_, _), ys = lax.scan(outer, (state0, None), xs)
+        frames = jax.tree_util.tree_map(
+            lambda f0, y: jnp.concatenate([f0[None], y.reshape((-1,) + y.shape[2:])]),
+            frame0, ys)
     else:
         frames = jax.tree_util.tree_map(
-            lambda f: jnp.zeros((T,) + f.shape, f.dtype).at[0].set(f), first)
-    carry = ((S0, S0 if memory == "lagrangian" else None, U0), frames)
-    pieces = [jax.tree_util.tree_map(lambda f: f[None], first)]
-    full = (K // chunk) * chunk
-    if full:
-        xs = tuple(a[:full].reshape(K // chunk, chunk) for a in (t0s, hs, slots))
-        carry, ys = lax.scan(outer, carry, (jnp.arange(K // chunk),) + xs)
-        pieces.append(jax.tree_util.tree_map(lambda y: y.reshape((full,) + y.shape[2:]), ys))
-    if full < K:
-        carry, ys = outer(carry, (jnp.asarray(K // chunk), t0s[full:], hs[full:], slots[full:]))
-        pieces.append(ys)
-    if every_step:
-        carry = (carry[0], jax.tree_util.tree_map(lambda *p: jnp.concatenate(p), *pieces))
-    S_t, U_free_t, starts_t = carry[1]
-    if direct:
-        S_t, ids = jax.vmap(lambda z: isotonic_with_pools(z, m))(S_t)
-        S_t = S_t.at[0].set(S0)
-        starts_t = obs.starts_from_ids(ids).at[0].set(starts0)
-    return _trajectory(save, S_t + Xt[None], U_free_t, starts_t, m, memory, outputs)
+            lambda f: jnp.zeros((save.shape[0],) + f.shape, f.dtype).at[0].set(f), frame0)
+        (_, frames), _ = lax.scan(outer, (state0, frames), xs)
+    fields = model.observe(sys_, force, frames, outputs)
+    return Trajectory(
+        t=save,
+        X=fields["S"] + sys_.Xt[None] if "X" in outputs else None,
+        U=fields["U"] if "U" in outputs else None,
+        U_free=fields["U_free"] if "U_free" in outputs else None,
+        Gamma=fields["Gamma"] if "Gamma" in outputs else None,
+    )
 
 
 def _report_progress(index, t, K, chunk):
-    done = min((int(index) + 1) * chunk, K)
-    print(f"jgranular.simulate: step {done}/{K}, t = {float(t):.6g}", file=sys.stderr, flush=True)
-
-
-def _trajectory(save, X_t, U_free_t, starts_t, m, memory, outputs):
-    """Velocities and adhesion potential of the saved frames, from U_free and the pools."""
-    U_t = G_t = None
-    if "U" in outputs or "Gamma" in outputs:
-        # t = 0: right-limit velocity = tangent-cone projection in both memory models
-        U_first = obs.pool_velocity(U_free_t[0], m, starts_t[0], "adhesion")
-        U_rest = jax.vmap(lambda u, s: obs.pool_velocity(u, m, s, memory))(
-            U_free_t[1:], starts_t[1:])
-        U_t = jnp.concatenate([U_first[None], U_rest], axis=0)
-        if "Gamma" in outputs:
-            G_t = jax.vmap(lambda u, uf, s: obs.adhesion_potential(u, uf, m, s))(
-                U_t, U_free_t, starts_t)
-    return Trajectory(
-        t=save,
-        X=X_t if "X" in outputs else None,
-        U=U_t if "U" in outputs else None,
-        U_free=U_free_t if "U_free" in outputs else None,
-        Gamma=G_t,
-    )
+    done = min((int(index) + 1) * chunk, int(K))
+    print(f"jgranular.simulate: step {done}/{int(K)}, t = {float(t):.6g}", file=sys.stderr,
+          flush=True)

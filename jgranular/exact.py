@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ._simulate import Trajectory
+from ._trajectory import Trajectory
 
 __all__ = ["two_blocks", "heterogeneous", "contact_time", "release_time", "block_gap"]
 

@@ -22,7 +22,7 @@ from scipy.optimize import isotonic_regression as scipy_isotonic
 
 import jgranular as jg
 from jgranular._projection import compressed_map, isotonic_with_pools
-from jgranular._scene import spacing_slack
+from jgranular._checks import spacing_slack
 from jgranular._simulate import time_grid
 
 # --------------------------------------------------------------------------------------
