@@ -13,11 +13,13 @@ import argparse
 import os
 import sys
 
-from ._io import atomic_write as atomic_write  # re-exported: commands write through it
+from . import _commands
+from ._commands import UsageError as UsageError
+from ._io import atomic_write as atomic_write  # kept importable from here (older callers)
 
-
-class UsageError(Exception):
-    """A bad argument or input file: reported as one line, exit code 2."""
+# the function of jgranular._commands that runs each command (looked up when called)
+_RUNS = {"reproduce": "reproduce", "simulate": "simulate_to_file", "fit": "cli_fit",
+         "bench": "bench"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -78,20 +80,7 @@ def main(argv=None):
     args = None
     try:
         args = parser.parse_args(argv)
-        if args.command == "reproduce":
-            from ._reproduce import reproduce
-
-            reproduce(args.out, n=args.n, dt=args.dt, n_hetero=args.n_hetero)
-        elif args.command == "simulate":
-            from ._reproduce import simulate_to_file
-
-            simulate_to_file(args)
-        elif args.command == "fit":
-            from .inverse import cli_fit
-
-            cli_fit(args)
-        elif args.command == "bench":
-            _bench(args)
+        getattr(_commands, _RUNS[args.command])(args)
     except UsageError as e:
         print(_one_line(str(e)), file=sys.stderr)
         return 2
@@ -110,21 +99,3 @@ def main(argv=None):
 def _one_line(text):
     return " ".join(str(text).split())
 
-
-def _bench(args):
-    import runpy
-    from pathlib import Path
-
-    candidates = [Path.cwd() / "benchmarks", Path(__file__).resolve().parents[1] / "benchmarks"]
-    folder = next((c for c in candidates if c.is_dir()), None)
-    if folder is None:
-        raise UsageError("jgranular bench: no benchmarks/ folder (run it from a source checkout)")
-    names = sorted(p.stem[len("bench_"):] for p in folder.glob("bench_*.py"))
-    chosen = names if args.name == "all" else [args.name]
-    for name in chosen:
-        if name not in names:
-            raise UsageError(f"jgranular bench: unknown benchmark {name!r}; have {names}")
-    sys.path.insert(0, str(folder))  # the scripts import their shared helpers (_common.py)
-    for name in chosen:
-        sys.argv = [f"bench_{name}.py"] + (["--quick"] if args.quick else [])
-        runpy.run_path(str(folder / f"bench_{name}.py"), run_name="__main__")

@@ -1,4 +1,5 @@
-"""`jgranular reproduce` (the paper's figures + errors) and `jgranular simulate` (to .npz)."""
+"""The paper's figures and a table of errors against the exact solutions (``jgranular reproduce``
+is a thin caller of :func:`reproduce`, in :mod:`jgranular._commands`)."""
 
 from __future__ import annotations
 
@@ -9,17 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import UsageError, atomic_write
+from ._io import atomic_write
 
 TWO_BLOCK_TIMES = (0.64, 1.0, 1.5, 2.0, 3.0)
 HETERO_TIMES = (0.1, 0.5, 0.8)
 ALPHA, T_STAR = 0.5, 1.0
-
-
-def _enable_x64():
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
 
 
 def _errors(traj, ex, jumps=()):
@@ -47,21 +42,21 @@ def _save_png(fig, path):
 def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
     """Write the paper's figures (two blocks, both memory models; heterogeneous scene) as PNG
     in ``out``, plus ``errors.json``; print a table of errors against the exact solutions.
-    Runs in float64 (this command turns JAX's x64 mode on and says so)."""
+    Runs in the dtype JAX gives (``jgranular reproduce`` turns float64 on first)."""
     import matplotlib
 
     matplotlib.use("Agg")
-    _enable_x64()
     import jax.numpy as jnp
 
     import jgranular as jg
     from jgranular import plot as jplot
 
     if n < 2 or n_hetero < 1 or not (dt > 0 and math.isfinite(dt)):
-        raise UsageError("jgranular reproduce: need --n >= 2, --n-hetero >= 1 and --dt > 0")
+        raise ValueError(f"reproduce needs n >= 2, n_hetero >= 1 and a finite dt > 0, got "
+                         f"n = {n}, n_hetero = {n_hetero}, dt = {dt}")
     out = Path(out)
     say = (lambda *a: None) if quiet else print
-    say(f"jgranular reproduce: float64 (x64 enabled by this command), n = {n}, dt = {dt}")
+    say(f"reproduce: {jnp.zeros(()).dtype}, n = {n}, dt = {dt}")
     report = {"n": n, "dt": dt, "alpha": ALPHA, "t_star": T_STAR, "cases": {}}
     scene = jg.two_blocks(n)
     force = jg.SwitchingForce(ALPHA, T_STAR)
@@ -124,27 +119,3 @@ def _format_table(table):
             fmt(r[k]) for k in ("X", "U", "U_free", "Gamma")))
     return "\n".join(lines)
 
-
-def simulate_to_file(args):
-    """`jgranular simulate ... --out FILE.npz` (``_io.save_trajectory_npz``: keys t, X, U,
-    U_free, Gamma, m, X0, U0, rho_max)."""
-    if not str(args.out).endswith(".npz"):
-        raise UsageError(f"jgranular simulate: --out must name a .npz file, got {args.out!r}")
-    if args.x64:
-        _enable_x64()
-    import jgranular as jg
-    from jgranular._io import save_trajectory_npz
-
-    two = args.scene == "two-blocks"
-    n = args.n if args.n is not None else (2000 if two else 1000)
-    t_final = args.t_final if args.t_final is not None else (3.0 if two else 0.8)
-    t_star = args.t_star if args.t_star is not None else (T_STAR if two else math.inf)
-    try:
-        scene = jg.two_blocks(n) if two else jg.heterogeneous(n)
-        force = jg.SwitchingForce(args.alpha, t_star, x_switch=0.0 if two else 0.5)
-        traj = jg.simulate(scene, force, t_final, args.dt, save_at=args.save_at,
-                           memory=args.memory, quadrature=args.quadrature)
-    except (ValueError, TypeError) as e:
-        raise UsageError(f"jgranular simulate: {e}") from None
-    save_trajectory_npz(args.out, traj, scene)
-    print(f"wrote {args.out}: {len(traj.t)} frames of {n} particles")

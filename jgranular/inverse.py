@@ -39,7 +39,6 @@ noise and a model that is smooth near the estimate (no contact event changing wi
 
 from __future__ import annotations
 
-import json
 import math
 from functools import partial
 from typing import NamedTuple
@@ -53,7 +52,7 @@ from ._forces import QUADRATURES, SwitchingForce
 from ._scene import Scene
 from ._simulate import MEMORIES, simulate
 
-__all__ = ["FitResult", "fit", "loss_landscape", "cli_fit", "METHODS"]
+__all__ = ["FitResult", "fit", "loss_landscape", "METHODS"]
 
 METHODS = ("gauss-newton", "levenberg-marquardt", "lbfgs", "adam")
 _FORCE_PARAMS = ("alpha", "t_star")
@@ -632,103 +631,3 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
     thetas = jnp.asarray(np.log(np.stack([A.ravel(), S.ravel()], axis=1)), scene.dtype)
     return np.asarray(_losses(thetas, data, spec=spec)).reshape(A.shape)
 
-
-# --------------------------------------------------------------------------- command line
-
-_OBSERVED_KEYS = ("t", "X", "m", "X0")
-
-
-def _load_observed(path):
-    """The arrays of an ``OBSERVED.npz`` written by ``jgranular simulate`` (numpy float64)."""
-    import zipfile
-
-    from ._cli import UsageError
-
-    try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise ValueError("a .npy array, not an .npz archive")
-        with z:
-            missing = [k for k in _OBSERVED_KEYS if k not in z.files]
-            if missing:
-                raise UsageError(f"jgranular fit: {path} lacks the keys {missing} (has "
-                                 f"{sorted(z.files)}); expected the output of jgranular simulate")
-            arrays = {k: z[k] for k in (*_OBSERVED_KEYS, "U_free", "rho_max") if k in z.files}
-    except FileNotFoundError:
-        raise UsageError(f"jgranular fit: no such file: {path}") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise UsageError(f"jgranular fit: cannot read {path} as .npz ({e})") from None
-    for k, a in arrays.items():
-        if a.dtype.kind not in "fiu":
-            raise UsageError(
-                f"jgranular fit: {path}: {k} must be a real array, got dtype {a.dtype}")
-    t, X, m, X0 = (arrays[k] for k in _OBSERVED_KEYS)
-    n = X0.shape[-1] if X0.ndim == 1 else -1
-    ok = (t.ndim == 1 and X.shape == (t.size, n) and m.shape == (n,)
-          and arrays.get("U_free", X).shape == X.shape
-          and np.shape(arrays.get("rho_max", 1.0)) in ((), (n,)))
-    if not ok:
-        shapes = {k: list(a.shape) for k, a in arrays.items()}
-        raise UsageError(f"jgranular fit: {path}: inconsistent shapes {shapes}; expected t [T], "
-                         "X and U_free [T, n], m and X0 [n], rho_max [] or [n]")
-    return arrays
-
-
-def _parse_particles(text):
-    from ._cli import UsageError
-
-    if text is None:
-        return None
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise UsageError(f"jgranular fit: --particles must be comma-separated integers, "
-                         f"got {text!r}") from None
-
-
-def _finite_or_none(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def cli_fit(args):
-    """``jgranular fit OBSERVED.npz``: print the estimates and standard errors; JSON to --out.
-
-    The scene is rebuilt from the file (m, X0, rho_max; U0 = U_free[0], or 0 if absent); the
-    observations are the positions X at the saved times t > 0 of the particles --particles.
-    """
-    from ._cli import UsageError, atomic_write
-
-    obs = _load_observed(args.observed)
-    if len(args.init) != 2:
-        raise UsageError(f"jgranular fit: --init needs two numbers alpha,t_star, got {args.init}")
-    particles = _parse_particles(args.particles)
-    keep = obs["t"] > 0
-    X = obs["X"][keep]
-    try:
-        if particles is not None:
-            X = X[:, _check_particles(particles, X.shape[1])]
-        U0 = obs["U_free"][0] if "U_free" in obs else np.zeros_like(obs["X0"])
-        scene = Scene(obs["m"], obs["X0"], U0, obs.get("rho_max"))
-        force = SwitchingForce(args.init[0], args.init[1], args.x_switch)
-        res = fit(scene, force, obs["t"][keep], X, particles=particles, dt=args.dt,
-                  memory=args.memory, method=args.method)
-    except (TypeError, ValueError) as e:
-        raise UsageError(f"jgranular fit: {e}") from None
-
-    estimates = {name: {"value": _finite_or_none(getattr(res.force, name)),
-                        "stderr": _finite_or_none(getattr(res.stderr, name))}
-                 for name in _FORCE_PARAMS}
-    for name, e in estimates.items():
-        print(f"{name:8s} = {e['value']:.6g} +/- {getattr(res.stderr, name):.2g}")
-    status = "converged" if res.converged else "NOT converged"
-    print(f"loss (mean squared residual) {float(res.loss):.3e}, {res.n_iter} iterations, {status}")
-    if args.out is not None:
-        payload = {
-            "observed": str(args.observed), "method": args.method, "memory": args.memory,
-            "dt": args.dt, "init": list(args.init), "x_switch": args.x_switch,
-            "particles": particles, "n_obs": int(X.size), "estimates": estimates,
-            "loss": _finite_or_none(res.loss), "n_iter": res.n_iter,
-            "converged": res.converged,
-        }
-        atomic_write(args.out, lambda fh: fh.write(json.dumps(payload, indent=2).encode()))

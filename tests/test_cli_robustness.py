@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import types
 import zipfile
 
 import jax.numpy as jnp
@@ -14,7 +13,7 @@ import numpy as np
 import pytest
 
 import jgranular as jg
-from jgranular import _cli
+from jgranular import _cli, _commands
 from jgranular._io import TrajectoryFile, atomic_write, load_trajectory_npz, save_trajectory_npz
 
 # ---------------------------------------------------------------- exit codes and stderr
@@ -66,14 +65,10 @@ def test_bench_with_unknown_name_exits_2(capsys, tmp_path, monkeypatch):
 
 
 def _fake_reproduce(monkeypatch, exc):
-    mod = types.ModuleType("jgranular._reproduce")
-
     def simulate_to_file(args):
         raise exc
 
-    mod.simulate_to_file = simulate_to_file
-    mod.reproduce = lambda *a, **k: None
-    monkeypatch.setitem(sys.modules, "jgranular._reproduce", mod)
+    monkeypatch.setattr(_commands, "simulate_to_file", simulate_to_file)
 
 
 @pytest.mark.parametrize(
@@ -388,14 +383,36 @@ def test_file_from_jgranular_simulate_loads(tmp_path, capsys):
     np.testing.assert_array_equal(np.asarray(scene.U0), traj.U_free[0])  # U0 = U_free[0]
 
 
-def test_file_from_save_trajectory_is_read_by_fit(tmp_path, run64):
-    from jgranular.inverse import _load_observed as reader
+def test_fit_reads_files_through_the_one_reader(tmp_path, capsys, monkeypatch, run64):
+    # `jgranular fit` reads OBSERVED.npz with _io.load_trajectory_npz: integer arrays are
+    # refused (the old reader of inverse.py took them) ...
     s, traj = run64
     p = tmp_path / "obs.npz"
-    save_trajectory_npz(p, traj, s, meta={"alpha": 0.5})
-    arrays = reader(str(p))
-    np.testing.assert_array_equal(arrays["X"], np.asarray(traj.X))
-    np.testing.assert_array_equal(arrays["m"], np.asarray(s.m))
+    save_trajectory_npz(p, traj, s)
+    with np.load(p) as z:
+        arrays = dict(z)
+    np.savez(tmp_path / "int.npz", **(arrays | {"m": np.ones(s.n, np.int64)}))
+    code, _, err = _main(capsys, ["fit", str(tmp_path / "int.npz")])
+    assert code == 2
+    _assert_one_line(err, "int.npz", "'m' must be a real floating-point array")
+    # ... and U0 is U_free[0] only when t[0] = 0 (the old reader took it at any t[0] > 0)
+    late = {k: v for k, v in arrays.items() if k != "U0"}
+    late = late | {k: late[k][1:] for k in ("t", "X", "U", "U_free", "Gamma") if k in late}
+    np.savez(tmp_path / "late.npz", **late)
+    seen = {}
+
+    def fake_fit(scene, force, t_obs, X_obs, **kwargs):
+        seen.update(scene=scene, t=t_obs, X=X_obs, particles=kwargs["particles"])
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(jg, "fit", fake_fit)
+    code, _, err = _main(capsys, ["fit", str(tmp_path / "late.npz"), "--particles", "0,3"])
+    assert code == 2 and "stop here" in err
+    assert float(late["t"][0]) > 0 and np.any(late["U_free"][0] != 0)
+    np.testing.assert_array_equal(np.asarray(seen["scene"].U0), np.zeros(s.n))
+    np.testing.assert_array_equal(seen["t"], late["t"])
+    np.testing.assert_array_equal(seen["X"], late["X"][:, [0, 3]])
+    assert seen["particles"] == [0, 3]
 
 
 def test_bad_simulate_values_exit_2(capsys, tmp_path):
