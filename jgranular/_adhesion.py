@@ -42,8 +42,8 @@ class Adhesion(mem.MemoryModel):
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, starts = frames
-        U, G = mem.velocities(sys, mem.tangent_velocity, U_free, starts, outputs)
-        return {"S": S, "U": U, "U_free": U_free, "Gamma": G}
+        U, G, W = mem.velocities(sys, mem.tangent_velocity, U_free, starts, outputs)
+        return {"S": S, "U": U, "U_free": U_free, "Gamma": G, "walls": W}
 
 
 jax.tree_util.register_dataclass(Adhesion, data_fields=[], meta_fields=[])

@@ -214,6 +214,35 @@ def _scene_shapes(shapes):
         )
 
 
+def scene_walls(walls, dtype):
+    """``Scene(walls=...)`` as a pair (left, right) of None or scalar leaves of ``dtype``.
+
+    None means no walls: (None, None). A concrete wall must be a real scalar (its value is
+    checked with the other scene rules); a traced one is kept as it is.
+    """
+    if walls is None:
+        return (None, None)
+    if isinstance(walls, (str, bytes)) or not hasattr(walls, "__len__") or len(walls) != 2:
+        raise TypeError(f"Scene.walls must be None or a pair (left, right) of numbers or None, "
+                        f"got {walls!r}")
+    out = []
+    for side, v in zip(("left", "right"), walls):
+        if v is None:
+            out.append(None)
+            continue
+        if isinstance(v, jax.core.Tracer):
+            out.append(v)
+            continue
+        if isinstance(v, (bool, str, bytes)) or np.asarray(v).dtype.kind not in "fiu":
+            raise TypeError(f"Scene.walls: the {side} wall must be a real number or None, "
+                            f"got {v!r}")
+        if np.ndim(v) != 0:
+            raise ValueError(f"Scene.walls: the {side} wall must be a scalar, got shape "
+                             f"{np.shape(v)}")
+        out.append(jnp.asarray(v, dtype))
+    return tuple(out)
+
+
 def scene_structure(scene):
     """Dtype and shape checks that need no values, so they hold for traced scenes too.
 
@@ -238,6 +267,20 @@ def scene_structure(scene):
         found = ", ".join(f"{k}: {v.name}" for k, v in dtypes.items())
         raise TypeError(f"Scene arrays have mixed dtypes ({found}); cast them to one")
     _scene_shapes({name: np.shape(v) for name, v in fields})
+    walls = getattr(scene, "walls", (None, None))
+    if not isinstance(walls, tuple) or len(walls) != 2:
+        raise TypeError(f"Scene.walls must be a pair (left, right), got {walls!r}")
+    for side, v in zip(("left", "right"), walls):
+        if v is None:
+            continue
+        if not hasattr(v, "dtype") or not jnp.issubdtype(v.dtype, jnp.floating):
+            raise TypeError(f"Scene.walls: the {side} wall must be a float scalar, got {v!r}")
+        if np.shape(v) != ():
+            raise ValueError(f"Scene.walls: the {side} wall must be a scalar, got shape "
+                             f"{np.shape(v)}")
+        if dtypes and np.dtype(v.dtype) != next(iter(dtypes.values())) and not is_weak(v):
+            raise TypeError(f"Scene.walls: the {side} wall has dtype {np.dtype(v.dtype).name}"
+                            f" but the scene is {next(iter(dtypes.values())).name}")
 
 
 def spacing_slack(X0, m, rho_max, xp=np):
@@ -250,7 +293,7 @@ def spacing_slack(X0, m, rho_max, xp=np):
     return slack, 64 * info.eps * xp.maximum(scale, info.tiny)
 
 
-def scene_rules(m, X0, U0, rho_max, xp):
+def scene_rules(m, X0, U0, rho_max, xp, walls=(None, None)):
     """The value rules of a scene, written once for numpy (``xp=np``) and traced jnp.
 
     Yields ``(ok, message, args)``: ``ok`` a boolean scalar, ``message`` a template with
@@ -280,6 +323,37 @@ def scene_rules(m, X0, U0, rho_max, xp):
                "than the compressed spacing {} (initial density above rho_max); pass "
                "project=True to project X0 onto the admissible set first",
                (i, i + 1, d[i], d[i] - slack[i]))
+    yield from _wall_rules(m, X0, rho_max, xp, walls)
+
+
+def _wall_rules(m, X0, rho_max, xp, walls):
+    left, right = walls
+    if left is None and right is None:
+        return
+    w = xp.broadcast_to(m if rho_max is None else m / rho_max, X0.shape)
+    w = xp.where(xp.isfinite(w), w, xp.zeros_like(w))
+    scale = xp.max(xp.abs(X0)) + xp.sum(w)
+    info = np.finfo(X0.dtype)
+    tol = 64 * info.eps * xp.maximum(scale, info.tiny)
+    for side, v in (("left", left), ("right", right)):
+        if v is not None:
+            yield (xp.isfinite(v), f"Scene.walls: the {side} wall must be finite (or None), "
+                   "got {}", (v,))
+    if left is not None and right is not None:
+        yield (left < right, "Scene.walls must be ordered: left = {} is not < right = {}",
+               (left, right))
+        need = xp.sum(w)
+        yield (right - left >= need - tol, "Scene.walls leave no room: the particles need a "
+               "length {} (the sum of m/rho_max) but the walls are {} apart",
+               (need, right - left))
+    if left is not None:
+        edge = X0[0] - 0.5 * w[0]
+        yield (edge >= left - tol, "Scene.X0 must lie inside the walls: particle 0 occupies "
+               "[{}, ...], below the left wall {}", (edge, left))
+    if right is not None:
+        edge = X0[-1] + 0.5 * w[-1]
+        yield (edge <= right + tol, "Scene.X0 must lie inside the walls: the last particle "
+               "occupies [..., {}], above the right wall {}", (edge, right))
 
 
 def _fmt(v):
@@ -287,17 +361,18 @@ def _fmt(v):
     return str(int(v)) if np.issubdtype(type(v), np.integer) else str(v)
 
 
-def scene_values(m, X0, U0, rho_max, *, traced=False):
+def scene_values(m, X0, U0, rho_max, *, walls=(None, None), traced=False):
     """Enforce :func:`scene_rules`: now (ValueError) on concrete arrays, or as checkify checks
     on traced ones (``traced=True``)."""
     if traced:
         from jax.experimental import checkify
 
-        for ok, message, args in scene_rules(m, X0, U0, rho_max, jnp):
+        for ok, message, args in scene_rules(m, X0, U0, rho_max, jnp, walls):
             checkify.check(ok, message, *args)
         return
     arrays = [np.asarray(a) for a in (m, X0, U0)]
     r = None if rho_max is None else np.asarray(rho_max)
-    for ok, message, args in scene_rules(*arrays, r, np):
+    walls = tuple(None if v is None else np.asarray(v) for v in walls)
+    for ok, message, args in scene_rules(*arrays, r, np, walls):
         if not ok:
             raise ValueError(message.format(*[_fmt(a) for a in args]))

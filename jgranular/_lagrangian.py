@@ -56,16 +56,20 @@ class Lagrangian(mem.MemoryModel):
         S, U_free, starts = frames
         if self.direct(force):  # project the saved free paths (frame 0 is admissible)
             S_rest, starts_rest = jax.vmap(lambda z: mem.project(sys, z))(S[1:])
-            starts = jnp.concatenate([mem.initial_pools(sys, S[0])[None], starts_rest])
+            starts = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                            mem.initial_pools(sys, S[0]), starts_rest)
             S = jnp.concatenate([S[:1], S_rest])
         if not mem.wants(outputs)[1]:
-            return {"S": S, "U": None, "U_free": U_free, "Gamma": None}
+            return {"S": S, "U": None, "U_free": U_free, "Gamma": None, "walls": None}
         # t = 0: the right-limit velocity is the tangent-cone projection in every model
-        U0, G0 = mem.velocities(sys, mem.tangent_velocity, U_free[:1], starts[:1], outputs)
-        U, G = mem.velocities(sys, mem.pool_mean_velocity, U_free[1:], starts[1:], outputs)
+        first = jax.tree_util.tree_map(lambda a: a[:1], starts)
+        rest = jax.tree_util.tree_map(lambda a: a[1:], starts)
+        U0, G0, W0 = mem.velocities(sys, mem.tangent_velocity, U_free[:1], first, outputs)
+        U, G, W = mem.velocities(sys, mem.pool_mean_velocity, U_free[1:], rest, outputs)
         U = jnp.concatenate([U0, U])
-        G = None if G is None else jnp.concatenate([G0, G])
-        return {"S": S, "U": U, "U_free": U_free, "Gamma": G}
+        if G is not None:
+            G, W = jnp.concatenate([G0, G]), jnp.concatenate([W0, W])
+        return {"S": S, "U": U, "U_free": U_free, "Gamma": G, "walls": W}
 
 
 jax.tree_util.register_dataclass(Lagrangian, data_fields=[], meta_fields=[])

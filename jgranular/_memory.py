@@ -22,8 +22,9 @@ import jax.numpy as jnp
 
 from . import _observables as obs
 from ._projection import block_mean, compressed_map, isotonic_with_pools
+from ._sums import segmented_cumsum
 
-__all__ = ["MemoryModel", "System", "system"]
+__all__ = ["MemoryModel", "Pools", "System", "system"]
 
 
 class System(NamedTuple):
@@ -34,6 +35,8 @@ class System(NamedTuple):
       Xt: the maximally compressed map X̃ [n] (X = S + X̃).
       rho_max: ρ* (None, a scalar or [n]), as in the scene.
       lo, hi: bounds on S from the walls (S_0 ≥ lo, S_{n−1} ≤ hi); −inf / +inf without walls.
+        A left wall a gives lo = a + w_0/2 − X̃_0, a right wall b gives
+        hi = b − w_{n−1}/2 − X̃_{n−1} (w = m/ρ*).
     """
 
     m: jax.Array
@@ -43,11 +46,35 @@ class System(NamedTuple):
     hi: jax.Array
 
 
+def widths(m, rho_max):
+    """w_i = m_i/ρ*_i [n] (ρ* None: 1)."""
+    return m if rho_max is None else jnp.broadcast_to(m / rho_max, m.shape)
+
+
 def system(scene):
-    """The :class:`System` of a scene."""
+    """The :class:`System` of a scene (its walls turned into bounds on S)."""
     Xt = compressed_map(scene.m, scene.rho_max)
     inf = jnp.asarray(jnp.inf, Xt.dtype)
-    return System(scene.m, Xt, scene.rho_max, -inf, inf)
+    left, right = getattr(scene, "walls", (None, None))
+    w = widths(scene.m, scene.rho_max)
+    lo = -inf if left is None else (left + 0.5 * w[0] - Xt[0]).astype(Xt.dtype)
+    hi = inf if right is None else (right - 0.5 * w[-1] - Xt[-1]).astype(Xt.dtype)
+    return System(scene.m, Xt, scene.rho_max, lo, hi)
+
+
+class Pools(NamedTuple):
+    """The contact structure of one frame (leading frame axes through ``vmap``).
+
+    Attributes:
+      starts: [n] bool, True at the first particle of each pool (a pool is a maximal run of
+        particles in contact, S constant on it). The particles against a wall form one pool
+        with it.
+      left, right: [] bool, whether the first (last) pool rests on the left (right) wall.
+    """
+
+    starts: jax.Array
+    left: jax.Array
+    right: jax.Array
 
 
 class MemoryModel:
@@ -73,7 +100,9 @@ class MemoryModel:
 
     def observe(self, sys, force, frames, outputs):
         """The saved fields from the stacked frames [T, ...]: a dict with "S" (positions in
-        S-coordinates), "U", "U_free" and "Gamma" [T, n] (None where not asked for)."""
+        S-coordinates), "U", "U_free" and "Gamma" [T, n], and "walls" [T, 2], the values of
+        Γ at the left and right walls (None where not asked for; the driver keeps "walls"
+        only for a scene with walls)."""
         raise NotImplementedError
 
 
@@ -84,43 +113,114 @@ def wants(outputs):
 
 
 # ----------------------------------------------------------------- contact geometry
+#
+# Walls bound S: lo ≤ S_0 ≤ … ≤ S_{n−1} ≤ hi. The bounded isotonic regression is the clipped
+# unbounded one (standard; its derivative is 0 on the clipped elements, which jnp.clip has),
+# and the clipped elements are one pool with their wall. Without walls lo = −inf, hi = +inf
+# and nothing is clipped.
 
 def project(sys, Z):
-    """The projection of Z onto {S non-decreasing}: (S, pool-start flags)."""
+    """The projection of Z onto {lo ≤ S non-decreasing ≤ hi}: (S, :class:`Pools`)."""
     S, ids = isotonic_with_pools(Z, sys.m)
-    return S, obs.starts_from_ids(ids)
+    starts = obs.starts_from_ids(ids)
+    at_lo, at_hi = S <= sys.lo, S >= sys.hi
+    S = jnp.clip(S, sys.lo, sys.hi)
+    return S, _wall_pools(starts, at_lo, at_hi)
+
+
+def _wall_pools(starts, at_lo, at_hi):
+    """Merge the prefix ``at_lo`` (the suffix ``at_hi``) into one pool with its wall."""
+    prev_hi = jnp.concatenate([jnp.zeros((1,), bool), at_hi[:-1]])
+    starts = (starts & ~at_lo & ~(at_hi & prev_hi)) | (at_hi & ~prev_hi)
+    starts = starts.at[0].set(True)
+    return Pools(starts, at_lo[0], at_hi[-1])
 
 
 def initial_pools(sys, S0):
-    """Pool-start flags of an admissible S0 (by contact, to round-off)."""
-    return obs.contact_starts(S0, sys.m, sys.rho_max)
+    """The :class:`Pools` of an admissible S0 (by contact, to round-off; a particle within
+    round-off of a wall rests on it)."""
+    starts = obs.contact_starts(S0, sys.m, sys.rho_max)
+    eps = jnp.finfo(S0.dtype).eps
+    w = widths(sys.m, sys.rho_max)
+    scale = jnp.max(jnp.abs(S0)) + jnp.max(jnp.abs(sys.Xt)) \
+        + jnp.sum(jnp.where(jnp.isfinite(w), w, 0.0))
+    tol = 64 * eps * scale
+    first = obs.ids_from_starts(starts)
+    left = S0[0] - sys.lo <= tol
+    right = sys.hi - S0[-1] <= tol
+    at_lo = left & (first == 0)
+    at_hi = right & (first == first[-1])
+    return _wall_pools(starts, at_lo, at_hi)
 
 
-def tangent_velocity(sys, U_free, starts):
-    """The projection of U_free onto the tangent cone at the pools ``starts`` (one frame):
-    the isotonic regression of U_free inside each congested pool."""
-    U = isotonic_with_pools(U_free, sys.m, starts)[0]
-    return jnp.where(obs.congested(starts), U, U_free)
+def wall_masks(pools):
+    """([n], [n]) bool: the particles of the pool on the left wall, and on the right wall."""
+    ids = obs.ids_from_starts(pools.starts)
+    return pools.left & (ids == 0), pools.right & (ids == ids[-1])
 
 
-def pool_mean_velocity(sys, U_free, starts):
-    """The mass-weighted mean of U_free over each pool (one frame)."""
-    U = block_mean(U_free, sys.m, obs.ids_from_starts(starts))
-    return jnp.where(obs.congested(starts), U, U_free)
+def in_contact(pools):
+    """[n] bool: the particles in a pool of more than one particle or against a wall."""
+    at_lo, at_hi = wall_masks(pools)
+    return obs.congested(pools.starts) | at_lo | at_hi
 
 
-def potential(sys, U, U_free, starts):
-    """Γ_i = Σ_{j ≤ i, same pool} m_j (U_j − U_free,j) (one frame), 0 off congested pools."""
-    return obs.adhesion_potential(U, U_free, sys.m, starts)
+def tangent_velocity(sys, U_free, pools):
+    """The projection of U_free onto the tangent cone at ``pools`` (one frame): the isotonic
+    regression of U_free inside each congested pool, bounded by U ≥ 0 in a pool on the left
+    wall and by U ≤ 0 in a pool on the right wall (the clipped regression again)."""
+    U = isotonic_with_pools(U_free, sys.m, pools.starts)[0]
+    at_lo, at_hi = wall_masks(pools)
+    zero = jnp.zeros_like(U)
+    U = jnp.where(at_lo, jnp.maximum(U, zero), U)
+    U = jnp.where(at_hi, jnp.minimum(U, zero), U)
+    return jnp.where(obs.congested(pools.starts) | at_lo | at_hi, U, U_free)
 
 
-def velocities(sys, velocity, U_free, starts, outputs):
-    """U and Γ of stacked frames [T, n], with the velocity rule ``velocity(sys, U_free,
-    starts)``; None where not asked for."""
+def pool_mean_velocity(sys, U_free, pools):
+    """The mass-weighted mean of U_free over each pool (one frame); 0 in a pool held by a
+    wall (the clipped projection does not move with its data there)."""
+    U = block_mean(U_free, sys.m, obs.ids_from_starts(pools.starts))
+    at_lo, at_hi = wall_masks(pools)
+    U = jnp.where(at_lo | at_hi, jnp.zeros_like(U), U)
+    return jnp.where(obs.congested(pools.starts) | at_lo | at_hi, U, U_free)
+
+
+def potential(sys, U, U_free, pools):
+    """Γ [n] at the right cell edges and its values at the walls [2] (one frame).
+
+    Γ_i = Σ_{j ≤ i, same pool} m_j (U_j − U_free,j), 0 off congested pools: 0 at every free
+    edge of a pool (to round-off: the tangent-cone projection keeps a free pool's momentum).
+    A pool on the left wall is summed from its free end, Γ_i = −Σ_{j > i, same pool}
+    m_j (U_j − U_free,j), and its value at the wall (the left edge of cell 0) is the wall's
+    accumulated reaction −Σ_pool m (U − U_free). A pool on the right wall is summed from its
+    free (left) end as usual, and its value at the wall is Γ_{n−1}. A pool held by both
+    walls has no free end: its constant is fixed so that max Γ = 0 (the least reactions
+    that keep Γ ≤ 0; a packed column between floor and ceiling puts its weight on the
+    floor). Wall values are 0 where no pool rests on the wall.
+    """
+    d = sys.m * (U - U_free)
+    G = segmented_cumsum(d, pools.starts)
+    at_lo, at_hi = wall_masks(pools)
+    zero = jnp.zeros_like(G)
+    total = jnp.sum(jnp.where(at_lo, d, zero))
+    both = at_lo[-1] & pools.right  # one pool from wall to wall
+    top = jnp.maximum(jnp.max(jnp.where(at_lo, G, -jnp.inf)), 0.0)
+    reaction = jnp.where(both, -top, -total)
+    G = jnp.where(at_lo, G + reaction, G)
+    G = jnp.where(obs.congested(pools.starts) | at_lo | at_hi, G, zero)
+    walls = jnp.stack([jnp.where(pools.left, reaction, 0.0),
+                       jnp.where(pools.right, G[-1], 0.0)]).astype(G.dtype)
+    return G, walls
+
+
+def velocities(sys, velocity, U_free, pools, outputs):
+    """U, Γ [T, n] and the wall values of Γ [T, 2] of stacked frames, with the velocity rule
+    ``velocity(sys, U_free, pools)``; None where not asked for."""
     if not wants(outputs)[1]:
-        return None, None
-    U = jax.vmap(lambda u, s: velocity(sys, u, s))(U_free, starts)
-    G = None
+        return None, None, None
+    U = jax.vmap(lambda u, p: velocity(sys, u, p))(U_free, pools)
+    G = W = None
     if "Gamma" in outputs:
-        G = jax.vmap(lambda u, uf, s: potential(sys, u, uf, s))(U, U_free, starts)
-    return U, G
+        G, W = jax.vmap(lambda u, uf, p: potential(sys, u, uf, p))(U, U_free, pools)
+    return U, G, W

@@ -8,19 +8,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import integer, is_concrete, scene_arrays, scene_values
+from ._checks import integer, is_concrete, scene_arrays, scene_values, scene_walls
 
 __all__ = ["Scene", "two_blocks", "heterogeneous", "from_density"]
 
 
-def _project(X0, m, rho_max):
-    """``jg.project``, jit-compiled (op by op, the first call took seconds)."""
+def _project(X0, m, rho_max, walls):
+    """``jg.project`` (bounded by the walls), jit-compiled (op by op, the first call took
+    seconds)."""
     global _project_jit
     if _project_jit is None:
-        from ._projection import project
+        _project_jit = jax.jit(_project_bounded)
+    return _project_jit(X0, m, rho_max, walls)
 
-        _project_jit = jax.jit(project)
-    return _project_jit(X0, m, rho_max)
+
+def _project_bounded(X0, m, rho_max, walls):
+    from . import _memory as mem
+
+    sys_ = mem.system(_Fields(m, X0, rho_max, walls))
+    return mem.project(sys_, X0 - sys_.Xt)[0] + sys_.Xt
+
+
+class _Fields:  # what _memory.system reads of a scene
+    def __init__(self, m, X0, rho_max, walls):
+        self.m, self.X0, self.rho_max, self.walls = m, X0, rho_max, walls
 
 
 _project_jit = None
@@ -37,37 +48,49 @@ class Scene:
       rho_max: maximal density ρ* carried by each particle: None (ρ* = 1, no array is
         stored), a scalar, or [n]. ``inf`` removes the spacing constraint (pressureless
         sticky particles). ρ* is a Lagrangian label: it travels with its particle.
+      walls: (left, right), the positions of two walls; either may be None (no wall on
+        that side). Default None: no walls, stored as (None, None). Particle i occupies
+        [X_i − w_i/2, X_i + w_i/2], w_i = m_i/ρ*_i, so the scene needs
+        left ≤ X_0 − w_0/2 and X_{n−1} + w_{n−1}/2 ≤ right. A wall given is a scalar
+        pytree leaf of the scene's dtype (differentiable, vmappable); a missing one is
+        static structure.
 
     All array attributes are pytree leaves, so a Scene can be differentiated (w.r.t. ``X0``,
-    ``U0``) and vmapped. Concrete inputs are validated on construction (sorted, finite,
-    m > 0, ρ* > 0, spacing compatible with ρ*); traced inputs are not (see
+    ``U0``, the walls) and vmapped. Concrete inputs are validated on construction (sorted,
+    finite, m > 0, ρ* > 0, spacing compatible with ρ*, walls finite and ordered with room
+    for the particles, X0 inside them); traced inputs are not (see
     ``simulate(..., validate="checkify")``).
 
     ``project=True`` replaces X0 by its mass-weighted projection onto the admissible set
-    (``jg.project``) before validating: overlapping particles (initial density above ρ*)
-    are pushed apart by the least mass-weighted displacement, and an X0 out of order is put
-    in order the same way (as a sticky collision would). It works on traced inputs too.
+    (``jg.project``, bounded by the walls) before validating: overlapping particles (initial
+    density above ρ*) are pushed apart by the least mass-weighted displacement, and an X0
+    out of order is put in order the same way (as a sticky collision would). It works on
+    traced inputs too.
 
     >>> import jgranular as jg
     >>> s = jg.Scene(m=[0.5, 0.5], X0=[0.0, 1.0], U0=[1.0, -1.0])
     >>> s.n
     2
+    >>> jg.Scene(m=[0.5], X0=[0.25], U0=[0.0], walls=(0.0, None)).walls[1] is None
+    True
     """
 
-    __slots__ = ("m", "X0", "U0", "rho_max")
+    __slots__ = ("m", "X0", "U0", "rho_max", "walls")
 
-    def __init__(self, m, X0, U0, rho_max=None, *, project=False):
-        if is_concrete(m, X0, U0, rho_max):
+    def __init__(self, m, X0, U0, rho_max=None, walls=None, *, project=False):
+        if is_concrete(m, X0, U0, rho_max, walls):
             m, X0, U0, rho_max = scene_arrays(m, X0, U0, rho_max)
+            walls = scene_walls(walls, X0.dtype)
             if project:
-                X0 = _project(X0, m, rho_max)
-            scene_values(m, X0, U0, rho_max)
+                X0 = _project(X0, m, rho_max, walls)
+            scene_values(m, X0, U0, rho_max, walls=walls)
         else:  # traced: no value checks, but the same arrays and the same projection
             m, X0, U0 = jnp.asarray(m), jnp.asarray(X0), jnp.asarray(U0)
             rho_max = None if rho_max is None else jnp.asarray(rho_max)
+            walls = scene_walls(walls, X0.dtype)
             if project:
-                X0 = _project(X0, m, rho_max)
-        self.m, self.X0, self.U0, self.rho_max = m, X0, U0, rho_max
+                X0 = _project(X0, m, rho_max, walls)
+        self.m, self.X0, self.U0, self.rho_max, self.walls = m, X0, U0, rho_max, walls
 
     @property
     def n(self) -> int:
@@ -88,18 +111,29 @@ class Scene:
         fields.update(changes)
         return Scene(**fields)
 
+    @property
+    def has_walls(self) -> bool:
+        """True when at least one wall is set (static: it is the pytree structure)."""
+        return any(w is not None for w in self.walls)
+
     def tree_flatten(self):
-        return (self.m, self.X0, self.U0, self.rho_max), None
+        # a missing wall is None: pytree structure, not a leaf
+        return (self.m, self.X0, self.U0, self.rho_max, self.walls), None
 
     @classmethod
     def tree_unflatten(cls, aux, leaves):
         obj = object.__new__(cls)
-        obj.m, obj.X0, obj.U0, obj.rho_max = leaves
+        obj.m, obj.X0, obj.U0, obj.rho_max, obj.walls = leaves
         return obj
 
     def __repr__(self):
         rho = "1" if self.rho_max is None else f"array{np.shape(self.rho_max)}"
-        return f"Scene(n={self.n}, dtype={self.dtype}, rho_max={rho})"
+        walls = ""
+        if self.has_walls:
+            shown = ["None" if w is None else (f"{float(w):g}" if is_concrete(w) and np.ndim(w) == 0
+                                               else "array") for w in self.walls]
+            walls = f", walls=({shown[0]}, {shown[1]})"
+        return f"Scene(n={self.n}, dtype={self.dtype}, rho_max={rho}{walls})"
 
 
 def _default_dtype(dtype):

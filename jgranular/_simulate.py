@@ -112,10 +112,10 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
     model.check(scene.dtype, validate)
     if validate != "none":
         arrays = (scene.m, scene.X0, scene.U0, scene.rho_max)
-        if checks.is_concrete(*arrays):
-            checks.scene_values(*arrays)
+        if checks.is_concrete(*arrays, scene.walls):
+            checks.scene_values(*arrays, walls=scene.walls)
         elif validate == "checkify":
-            checks.scene_values(*arrays, traced=True)
+            checks.scene_values(*arrays, walls=scene.walls, traced=True)
     return model, t_final, dt, save_at, outputs
 
 
@@ -319,6 +319,7 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
         U=fields["U"] if "U" in outputs else None,
         U_free=fields["U_free"] if "U_free" in outputs else None,
         Gamma=fields["Gamma"] if "Gamma" in outputs else None,
+        wall_reaction=fields.get("walls") if "Gamma" in outputs and scene.has_walls else None,
     )
 
 

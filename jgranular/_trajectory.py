@@ -11,7 +11,8 @@ import numpy as np
 __all__ = ["Trajectory"]
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["t", "X", "U", "U_free", "Gamma"],
+@partial(jax.tree_util.register_dataclass, data_fields=["t", "X", "U", "U_free", "Gamma",
+                                                          "wall_reaction"],
          meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
@@ -23,7 +24,16 @@ class Trajectory:
       U: velocities [T, n]: the velocity just after t (see ``docs/model.md`` for when this
         right limit is exact at a contact instant).
       U_free: free velocities U0 + ∫ f ds [T, n].
-      Gamma: adhesion potential at the right cell edges [T, n]; 0 off congested pools.
+      Gamma: adhesion potential at the right cell edges [T, n]; 0 off congested pools and at
+        every free edge of a congested pool. A pool resting on a left wall is summed from its
+        free end, Γ_i = −Σ_{j > i, same pool} m_j (U_j − U_free,j).
+      wall_reaction: the values of Γ at the walls [T, 2] (left, right): the wall's
+        accumulated reaction, with Γ's sign (≤ 0 in the adhesion model, where the left
+        entry is −(the impulse the left wall has given the particles along +x) and the right
+        entry is +(the impulse of the right wall along +x)); 0 while no pool rests on that
+        wall. For one particle at a wall it is Maury's γ (γ = m·u_free while stuck). The
+        right entry equals Gamma[:, −1] while a pool rests on the right wall. None when the
+        scene has no walls (or Gamma was not asked for).
 
     Fields not asked for through ``simulate(..., outputs=...)`` are None.
 
@@ -39,6 +49,7 @@ class Trajectory:
     U: jax.Array | None
     U_free: jax.Array | None
     Gamma: jax.Array | None
+    wall_reaction: jax.Array | None = None
 
     def at(self, t):
         """The index of the frame saved at time ``t``.
