@@ -101,7 +101,7 @@ def naive_single_loop_pav(y, w):
     """The PAV one writes first: one lax.while_loop whose every iteration either merges the top
     two blocks of a stack (means compared with a division) or pushes the next element; the
     solution rebuilt with jnp.repeat. Under vmap every iteration rewrites whole [B, n] stacks
-    (MODEL.md §6's 6 000–27 000 ns per element)."""
+    (6 000–27 000 ns per element in the feasibility studies that preceded this project)."""
     n = y.shape[0]
 
     def violated(k, S, W):

@@ -14,14 +14,14 @@ What is measured, all in the same run (ratios are between numbers of this run on
    printed (expected ~1e-12 or below).
 3. The paper's method: one CVXOPT QP per step, ``cvxopt.solvers.qp`` with P = diag(m) (the
    mass-weighted objective ½ Σ m (X − Z)²) and the (N−1)×N sparse difference matrix G
-   (MODEL.md erratum 4: the paper's N×N G adds a false constraint). Only a few steps are
-   solved (spread over the run, each fed the exact pre-projection state of the numpy loop);
+   (docs/model.md §6, erratum 4: the paper's N×N G adds a false constraint). Only a few
+   steps are solved (spread over the run, each fed the exact pre-projection state of the numpy loop);
    the total for all steps is EXTRAPOLATED from their median, and the output says so. The
    QP's position error against the exact (PAV) projection of the same Z, at CVXOPT's
    default tolerances, is reported.
 4. Gradient of a trajectory loss L = Σ_{t ∈ {1.5, 2.5, 3}} Σ_i X_i(t)² w.r.t. the
    SwitchingForce leaves (α, t*, x_switch): ``jit(grad(L))`` vs ``jit(L)``, as a ratio, with
-   the gradient checked against the closed form of MODEL.md §4 (quadrature "exact").
+   the gradient checked against the closed form of docs/model.md §4 (quadrature "exact").
 5. Ensembles at N = 200: ``jit(vmap(simulate))`` over B forces (α and t* varied) vs a
    Python loop of B calls of the (already compiled) single-run ``simulate``.
 
@@ -350,7 +350,8 @@ def run(quick):
                "grad": {"alpha": float(g.alpha), "t_star": float(g.t_star),
                         "x_switch": float(g.x_switch)}}
         if quadrature == "exact":
-            # closed form (MODEL.md §4): stuck at 1.5; at t > 2t*: X = X0 + σ(g/2 − α(t−2t*)²/2)
+            # closed form (docs/model.md §4), stuck at 1.5;
+            # at t > 2t*: X = X0 + σ(g/2 − α(t−2t*)²/2)
             ex = jg.exact.two_blocks(scene, force, loss_times)
             sig = np.where(X0 < 0, 1.0, -1.0)
             dA = dT = 0.0

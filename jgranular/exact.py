@@ -5,7 +5,7 @@
 - :func:`heterogeneous`: the paper's variable-ρ* scene and its growing congested zone.
 
 Each returns a :class:`jgranular.Trajectory` of numpy arrays with the fields of a simulation.
-Derivations: the project README ("The model") and ``shared/reference/MODEL.md`` §4.
+Derivations: ``docs/model.md`` §4.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The stepper against the closed-form solutions of MODEL.md §4.
+"""The stepper against the closed-form solutions of docs/model.md §4.
 
 Two equal blocks under the paper's switching force (both memory models, contact before t*,
 after t*, or never), the release times, the order of the ``left`` quadrature, ``midpoint``
@@ -53,7 +53,7 @@ def errors(traj, exact, t_c):
 
 
 def test_closed_form_event_times():
-    # the numbers quoted in MODEL.md §2 and §4 for the paper's values
+    # the numbers quoted in docs/model.md §3 and §4 for the paper's values
     assert jg.exact.contact_time(0.5, 1.0, 0.2048) == pytest.approx(0.64, abs=1e-15)
     assert jg.exact.release_time(0.5, 1.0, 0.2048, "adhesion") == 2.0
     assert jg.exact.release_time(0.5, 1.0, 0.2048, "lagrangian") == pytest.approx(3.2611, abs=1e-4)

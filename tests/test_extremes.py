@@ -201,7 +201,7 @@ EPS64 = float(np.finfo(np.float64).eps)
 EPS32 = float(np.finfo(np.float32).eps)
 ALPHA, T_STAR, GAP = 0.5, 1.0, 0.2048  # the paper's values; t1 = sqrt(g/α) = 0.64
 # save times: both switching times 1 and 2, and around (not at) the contact t1 = 0.64,
-# where U and Γ jump (MODEL.md §4: test only X there)
+# where U and Γ jump (docs/model.md §5: test only X there)
 SA = (0.3, 0.63, 0.65, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 
@@ -387,7 +387,7 @@ def test_single_particle_without_crossing_is_exact():
 
 @pytest.mark.slow
 def test_unequal_blocks_drift_across_the_switch_point():
-    # MODEL.md errata 2: with unequal blocks the merged block drifts and particles cross
+    # docs/model.md §6, erratum 2: with unequal blocks the merged block drifts and particles cross
     # x = 0; no closed form, so: sanity, momentum, and that the crossing really happens
     s = jg.two_blocks(300, lengths=(1.0, 0.5))
     traj = jg.simulate(s, jg.SwitchingForce(ALPHA, T_STAR), 3.0, 0.01, save_at=SA)
@@ -541,7 +541,7 @@ def test_admissible_expanding_velocity_on_a_congested_block_is_kept():
 
 @pytest.mark.slow
 def test_heterogeneous_scene_against_exact():
-    # the paper's second test; MODEL.md §4: X ~ N⁻², Γ ~ N⁻¹ (here N = 1000, dt = 1e-3)
+    # the paper's second test; docs/model.md §4: X ~ N⁻², Γ ~ N⁻¹ (here N = 1000, dt = 1e-3)
     s = jg.heterogeneous(1000)
     traj = jg.simulate(s, HETERO_FORCE, 0.8, 1e-3, save_at=(0.2, 0.4, 0.6, 0.8))
     assert_sane(traj, s)
