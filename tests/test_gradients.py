@@ -15,6 +15,9 @@ import pytest
 
 import jgranular as jg
 
+import helpers
+from helpers import assert_trees_close, central_difference
+
 EPS64 = np.finfo(np.float64).eps
 ALPHA, T_STAR = 0.5, 1.0
 SCENE = jg.two_blocks(20)
@@ -31,10 +34,6 @@ def closed_form(memory, T):
     if memory == "adhesion":
         return SIGMA * 2 * ALPHA * (T - 2 * T_STAR), -SIGMA * (T - 2 * T_STAR) ** 2 / 2
     return SIGMA * 2 * ALPHA * (T - T_STAR), SIGMA * (T_STAR**2 - (T - 2 * T_STAR) ** 2 / 2)
-
-
-def central_difference(f, x, eps):
-    return (np.asarray(f(x + eps)) - np.asarray(f(x - eps))) / (2 * eps)
 
 
 P0 = (jnp.asarray(ALPHA), jnp.asarray(T_STAR))
@@ -99,14 +98,10 @@ FORCE = jg.FunctionForce(wave_trap, {"k": 2.0, "c": 0.05, "a": 0.3, "om": 2.0})
 def loose_scene(seed, n=10):
     """Particles with gaps (so X0 can be perturbed and stay admissible) heading into
     collisions under the trap."""
-    rng = np.random.default_rng(seed)
-    m = rng.uniform(0.5, 1.5, n) / n
-    rho = rng.uniform(0.8, 1.5, n)
-    w = m / rho
-    X0 = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) + rng.uniform(0.02, 0.1, n - 1))])
-    X0 -= X0.mean()
-    U0 = -0.8 * X0 + 0.3 * rng.standard_normal(n)
-    return jg.Scene(m, X0, U0, rho)
+    return helpers.random_scene(
+        np.random.default_rng(seed), n, rho_range=(0.8, 1.5),
+        gaps=lambda rng, k: rng.uniform(0.02, 0.1, k),
+        U0=lambda rng, X0: -0.8 * X0 + 0.3 * rng.standard_normal(n))
 
 
 def every_step(scene):
@@ -166,11 +161,6 @@ SAVE = [1.0, 2.0, 3.0]
 def frames(scene, force, outputs=("X", "U")):
     traj = jg.simulate(scene, force, 3.0, 0.05, save_at=SAVE, outputs=outputs)
     return tuple(getattr(traj, k) for k in outputs)
-
-
-def assert_trees_close(a, b, atol):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=atol)
 
 
 ALPHAS = jnp.array([0.5, 0.3, 0.8])
@@ -275,5 +265,5 @@ def test_second_derivative_of_a_simulation_in_alpha():
 
     d2 = float(jax.jacfwd(jax.grad(loss))(0.45))
     eps = 1e-5
-    fd = float((jax.grad(loss)(0.45 + eps) - jax.grad(loss)(0.45 - eps)) / (2 * eps))
+    fd = float(central_difference(jax.grad(loss), 0.45, eps))
     assert abs(d2) > 1.0 and d2 == pytest.approx(fd, rel=1e-6)

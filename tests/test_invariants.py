@@ -15,6 +15,7 @@ from scipy.optimize import isotonic_regression as scipy_isotonic
 
 import jgranular as jg
 from jgranular._observables import relative_density_excess
+import helpers
 
 N = 24  # one size, one time grid: each (force kind, memory) compiles once
 T_FINAL, DT = 1.5, 0.05
@@ -22,16 +23,12 @@ HYP = settings(max_examples=10, deadline=None, database=None, derandomize=True)
 
 
 def random_scene(seed, p_congested, sticky=False):
-    rng = np.random.default_rng(seed)
-    m = rng.uniform(0.5, 1.5, N) / N
-    rho = np.full(N, np.inf) if sticky else rng.uniform(0.5, 2.0, N)
-    w = m / rho
-    need = 0.5 * (w[1:] + w[:-1])
-    slack = np.where(rng.random(N - 1) < p_congested, 0.0, rng.exponential(1.0 / N, N - 1))
-    X0 = np.concatenate([[0.0], np.cumsum(need + slack)])
-    X0 -= X0.mean()
-    U0 = rng.standard_normal(N)  # O(1) speeds over T = 1.5 on a ~1.5 wide scene: collisions
-    return jg.Scene(m, X0, U0, rho)
+    return helpers.random_scene(
+        np.random.default_rng(seed), N, rho_range=None if sticky else (0.5, 2.0),
+        gaps=lambda rng, k: np.where(rng.random(k) < p_congested, 0.0,
+                                     rng.exponential(1.0 / N, k)),
+        # O(1) speeds over T = 1.5 on a ~1.5 wide scene: collisions
+        U0=lambda rng, X0: rng.standard_normal(N))
 
 
 def wave_trap(t, x, p):

@@ -10,6 +10,7 @@ import pytest
 
 import jgranular as jg
 from jgranular._simulate import time_grid
+from helpers import assert_trees_close
 
 SCENE = jg.two_blocks(40)
 FORCE = jg.SwitchingForce(0.5, 1.0)
@@ -26,8 +27,7 @@ def test_checkpoint_same_forward_and_gradient(checkpoint):
     g0 = jax.grad(_loss)(FORCE)
     g1 = jax.grad(lambda f: _loss(f, checkpoint=checkpoint))(FORCE)
     np.testing.assert_allclose(_loss(FORCE, checkpoint=checkpoint), _loss(FORCE), rtol=0)
-    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert_trees_close(g0, g1, rtol=1e-12, atol=1e-12)
     # a real sensitivity (not identically zero), so the comparison above means something
     assert float(g0.t_star) != 0.0
 
@@ -46,8 +46,7 @@ def test_progress_prints_and_changes_nothing(capfd):
     lines = [ln for ln in err.splitlines() if ln.startswith("jgranular.simulate: step")]
     assert 10 <= len(lines) <= 25, err
     assert lines[-1].startswith("jgranular.simulate: step 300/300")
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-        np.testing.assert_array_equal(x, y)
+    assert_trees_close(a, b)  # bitwise
 
 
 def test_outputs_subset_matches_full_run():
