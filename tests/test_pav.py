@@ -406,11 +406,13 @@ def test_no_whole_array_copies_and_one_kernel_per_loop_nest():
         assert not _big_copies(txt, {n, 3 * n, 2 * 3 * n}), name
     # The serial loop nests must each compile to a single kernel: XLA:CPU
     # tags them xla_cpu_small_call, and no while op is left in the entry
-    # computation.  (Skipped if this XLA has no such pass.)
+    # computation.  A canary: if the tag is gone (a new XLA, or a loop body
+    # over the byte budget), the kernels run op by op and lose their speed.
     for name in ["single", "single_barriers", "single_weights", "serial_rows"]:
         txt = cases[name]
-        if "xla_cpu_small_call" not in txt:
-            pytest.skip("this XLA:CPU does not hoist small while loops")
+        assert "xla_cpu_small_call" in txt, (
+            f"{name}: XLA:CPU no longer hoists the PAV loop nest into one kernel "
+            "(no xla_cpu_small_call in the HLO): check the jax version and the loop's state")
         entry = txt[txt.index("\nENTRY"):]
         assert " while(" not in entry, f"{name}: a PAV loop runs op by op (byte budget exceeded)"
 
@@ -463,6 +465,5 @@ def test_pool_weights_cost_nothing_when_not_asked():
     y, w = jnp.zeros(n), jnp.ones(n)
     plain = _fill_buffers(_hlo(lambda a, b: pav(a, b), y, w))
     weights = _fill_buffers(_hlo(lambda a, b: pav(a, b, with_weights=True), y, w))
-    if not plain:
-        pytest.skip("this XLA:CPU does not hoist small while loops")
+    assert plain, "XLA:CPU no longer hoists the fill loop (no xla_cpu_small_call)"
     assert sum(weights) == sum(plain) + 1, (plain, weights)
