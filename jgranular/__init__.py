@@ -1,8 +1,17 @@
 """jgranular: a differentiable JAX simulator of one-dimensional granular flow with memory
 effects (Perrin & Westdickenberg).
 
+The front door: everything public is imported from here (``import jgranular as jg``); the
+model is described in ``docs/model.md``, the API reference is built by Sphinx from ``docs/``.
+
 >>> import jgranular as jg
->>> traj = jg.simulate(jg.two_blocks(200), jg.SwitchingForce(0.5, 1.0), 3.0, 0.01)
+>>> scene, force = jg.two_blocks(20), jg.SwitchingForce(alpha=0.5, t_star=1.0)
+>>> traj = jg.simulate(scene, force, 3.0, 0.1)
+>>> traj.X.shape
+(31, 20)
+>>> exact = jg.exact.two_blocks(scene, force, traj.t)
+>>> bool(abs(traj.X - exact.X).max() < 1e-5)
+True
 """
 
 from . import exact as exact

@@ -76,6 +76,16 @@ def build_parser():
 
 
 def main(argv=None):
+    """Run ``jgranular ARGS`` (``argv``: the arguments, default ``sys.argv[1:]``).
+
+    Returns:
+      The exit code: 0, 2 for an input error (one line on stderr), 130 on Ctrl-C.
+
+    Example:
+      >>> from jgranular._cli import main
+      >>> main(["simulate", "--out", "run.txt"])
+      2
+    """
     parser = build_parser()
     args = None
     try:

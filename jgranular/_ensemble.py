@@ -20,7 +20,20 @@ __all__ = ["ensemble", "batch_mesh"]
 
 
 def batch_mesh(devices=None, axis_name="batch"):
-    """A 1-D mesh over ``devices`` (default: all local devices) for :func:`ensemble`."""
+    """A 1-D mesh over ``devices`` (default: all local devices) for :func:`ensemble`.
+
+    Args:
+      devices: the devices, default ``jax.devices()``.
+      axis_name: the name of the mesh's one axis.
+
+    Returns:
+      A ``jax.sharding.Mesh`` of shape ``(len(devices),)``.
+
+    Example:
+      >>> import jgranular as jg
+      >>> jg.batch_mesh().axis_names
+      ('batch',)
+    """
     devices = jax.devices() if devices is None else list(devices)
     return jax.sharding.Mesh(np.asarray(devices), (axis_name,))
 

@@ -119,11 +119,16 @@ def eulerian(traj, scene):
       EulerianFields with arrays shaped like ``traj.X``. ρ ≤ ρ* holds iff the positions are
       admissible.
 
+    Example:
+      Two touching blocks of density 1 (ρ* = 1): the density is 1 in every cell.
+
     >>> import jgranular as jg
     >>> s = jg.two_blocks(20)
     >>> f = jg.eulerian(jg.simulate(s, jg.SwitchingForce(0.5, 1.0), 1.0, 0.1), s)
     >>> f.rho.shape
     (11, 20)
+    >>> bool(abs(float(f.rho[0].max()) - 1.0) < 1e-5)
+    True
     """
     X = jnp.asarray(traj.X)  # canonical dtype (a float64 numpy exact solution without x64)
     m = jnp.broadcast_to(scene.m, X.shape)
@@ -138,8 +143,23 @@ def eulerian(traj, scene):
 
 
 def momentum(traj, scene):
-    """Total momentum Σ m U and Σ m U_free per frame ([T] each); they agree (projections
-    conserve momentum)."""
+    """Total momentum Σ m U and Σ m U_free per frame; they agree (projections conserve
+    momentum).
+
+    Args:
+      traj: a Trajectory with U and U_free [T, n].
+      scene: the Scene that produced it (its masses).
+
+    Returns:
+      ``(Σ m U, Σ m U_free)``, each [T].
+
+    Example:
+      >>> import jgranular as jg
+      >>> s = jg.two_blocks(20)
+      >>> p, p_free = jg.momentum(jg.simulate(s, jg.SwitchingForce(0.5, 1.0), 1.0, 0.1), s)
+      >>> p.shape, bool(abs(p - p_free).max() < 1e-6)
+      ((11,), True)
+    """
     m = jnp.broadcast_to(scene.m, traj.U.shape)
     return jnp.sum(m * traj.U, axis=-1), jnp.sum(m * traj.U_free, axis=-1)
 

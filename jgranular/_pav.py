@@ -30,18 +30,17 @@ How the kernels are made fast on XLA:CPU (see comments at each site)
    carries only, ``dynamic_slice``/``dynamic_update_slice`` of one element
    (``allow_negative_indices=False`` removes the index-wrapping ops), no
    prefetched copy of the next element, no block counter, one nested loop
-   (merges) instead of two.  Measured by bisecting the threshold: 0.83-0.92 kB
-   in float64 (0.60-0.65 kB in float32); about 10 ns per outer iteration,
-   against ~0.9 us per element when the pass does not fire.
+   (merges) instead of two (how close it is to the threshold, and what the
+   pass is worth: ``docs/implementation.md``; ``tests/test_pav.py`` fails if
+   the pass stops firing).
 2. *Branch-free advance.*  Each element costs one outer iteration: the current
    block is recorded unconditionally (dead writes if it then grows) and
    "absorb the element" versus "push a new block" is a select.  Merges, which
    only ever follow an absorb, run in the nested loop; its condition is
    recomputed from the carry rather than carried.
 3. *No scratch memory.*  The block stack lives inside the two output buffers
-   (layout below), so a call touches only ``y``, ``w`` (read) and the outputs.
-   On the 2-core VM this was measured on, every fresh megabyte costs page
-   faults worth ~0.5 ms, as much as the whole regression at n = 1e5.
+   (layout below), so a call touches only ``y``, ``w`` (read) and the outputs:
+   fresh memory costs page faults comparable to the regression itself.
 4. *No whole-array copies inside loops.*  A value read from a buffer that a
    loop later updates in place must feed that loop (data dependence), or XLA
    copies the buffer every iteration (O(n^2)).  Each such site is commented.
@@ -71,8 +70,8 @@ Batched kernels
     new top) touch ``[B * n]`` arrays; the loop exits early in chunks of trips.
     Scratch memory: the packed elements (``[B * n, 2]``) and the slot stack
     (``[B * n, 3]``).  On XLA:CPU the per-trip gathers and scatters (split
-    across threads by XLA's cost model) make this 3-8x slower than
-    ``"serial"``; on a GPU a serial loop is the slow one, hence the
+    across threads by XLA's cost model) make this slower than ``"serial"``
+    (``benchmarks/bench_projection.py``); on a GPU a serial loop is the slow one, hence the
     platform-dependent default (chosen when lowering, ``lax.platform_dependent``).
 """
 
@@ -570,9 +569,8 @@ def _scipy_rows(y, w, start):
 def pav_scipy(y, w, start=None):
     """``pav`` (no ``with_weights``) computed on the host by scipy's ``isotonic_regression``.
 
-    Optional backend (``jax.pure_callback``; needs scipy; the callback costs
-    ~0.3 ms per call on a 2-core CPU, ``benchmarks/bench_projection.py``, and
-    forces a device-host round trip).  Segments are solved
+    Optional backend (``jax.pure_callback``; needs scipy; each call is a
+    device-host round trip, timed in ``benchmarks/bench_projection.py``).  Segments are solved
     one scipy call each.  Under ``vmap`` the callback receives the whole batch
     at once (``vmap_method="broadcast_all"``).
     """

@@ -9,8 +9,7 @@ a segment sum over the pools, divided by each pool's weight (the kernel's, or it
 re-summation below float64; O(N), nothing dense). Reverse mode (``grad``, ``vjp``) is JAX's
 transpose of that linear map — one segment sum and a gather again — so forward mode
 (``jvp``, ``jacfwd``, needed by Gauss-Newton fitting) and reverse mode both work and cost the
-same (measured inside one program: a VJP costs 1.3–1.6 forwards,
-``benchmarks/bench_projection.py``).
+about the same (``benchmarks/bench_projection.py`` times both).
 A ``jax.custom_vjp`` would have blocked forward mode altogether, which is why we do not use one.
 Second order: forward over reverse (``jax.hessian``) and forward over forward work (the rule's
 own arithmetic, kernel included, is differentiated in forward mode; tested against JᵀJ and
@@ -59,18 +58,15 @@ def _pav_accurate(y, w, start, with_weights=False):
 
     The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
     once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
-    size, and the bias recurs every step (measured 1e-3 at k = 1e5: a congested block of 1e5
-    particles then sat 1e-4 off, ten times its half-spacing,
-    the particles beside the force's switch point felt the wrong sign, and X was off by 0.5
-    at t = 3). Below float64 the mean is corrected by the weighted mean of the residuals
+    size, and the bias recurs every step (what it did to a float32 run:
+    ``docs/implementation.md``). Below float64 the mean is corrected by the weighted mean of the residuals
     y − S (as small as the spread of the data in the pool, not as large as the data), summed
     with Kahan-compensated two-level scans (``_sums.segmented_cumsum``: error a few eps).
     Where the corrected means of two neighbouring pools come out of order (the kernel's
     rounding split a near-tie), a second PAV pass over the pools merges them, so the result
     stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
-    apart by less than its error) is not undone. Small n is corrected too: a pool of 20
-    equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4 uncorrected
-    (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
+    apart by less than its error) is not undone. Small n is corrected too (a small pool
+    re-summed every step drifts as well). float64 is returned exactly as the kernel computed it.
     """
     n = y.shape[-1]
     out_dtype = y.dtype
@@ -145,11 +141,21 @@ def isotonic_regression(y, weights=None):
       weights: positive weights [n]; ones when None.
 
     Returns:
-      The fitted non-decreasing sequence [n].
+      The fitted non-decreasing sequence [n], in the dtype of ``y`` (integers: JAX's default
+      float).
 
-    >>> import jax.numpy as jnp, jgranular as jg
-    >>> jg.isotonic_regression(jnp.array([1.0, 3.0, 2.0, 4.0]))
-    Array([1. , 2.5, 2.5, 4. ], dtype=float32)
+    Raises:
+      TypeError: ``y`` or ``weights`` is not a real array.
+      ValueError: ``y`` is not one-dimensional, or ``weights`` has another shape.
+
+    Example:
+      The violating pair (3, 2) is pooled to its mean:
+
+      >>> import jax.numpy as jnp, jgranular as jg
+      >>> jg.isotonic_regression(jnp.array([1.0, 3.0, 2.0, 4.0])).tolist()
+      [1.0, 2.5, 2.5, 4.0]
+      >>> jg.isotonic_regression(jnp.array([1.0, 3.0, 2.0]), jnp.array([1.0, 3.0, 1.0])).tolist()
+      [1.0, 2.75, 2.75]
     """
     y = _as_float_vector(y, "y")
     w = jnp.ones_like(y) if weights is None else _as_float_vector(weights, "weights", like=y)
@@ -196,11 +202,16 @@ def project(Z, m, rho_max=None):
       rho_max: maximal densities, scalar or [n]; None for ρ* = 1.
 
     Returns:
-      The admissible positions [n] closest to ``Z`` in the ``m``-weighted norm.
+      The admissible positions [n] closest to ``Z`` in the ``m``-weighted norm, in the dtype
+      of ``Z``.
 
-    >>> import jax.numpy as jnp, jgranular as jg
-    >>> jg.project(jnp.array([0.0, 0.5]), jnp.array([1.0, 1.0]))
-    Array([-0.25,  0.75], dtype=float32)
+    Example:
+      Two particles of width 1 whose centres are 0.5 apart are pushed to touching, about
+      their centre of mass:
+
+      >>> import jax.numpy as jnp, jgranular as jg
+      >>> jg.project(jnp.array([0.0, 0.5]), jnp.array([1.0, 1.0])).tolist()
+      [-0.25, 0.75]
     """
     Z = jnp.asarray(Z)
     m = jnp.asarray(m, Z.dtype)

@@ -42,7 +42,25 @@ def _save_png(fig, path):
 def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
     """Write the paper's figures (two blocks, both memory models; heterogeneous scene) as PNG
     in ``out``, plus ``errors.json``; print a table of errors against the exact solutions.
-    Runs in the dtype JAX gives (``jgranular reproduce`` turns float64 on first)."""
+
+    Runs in the dtype JAX gives (``jgranular reproduce`` turns float64 on first; the library
+    never does).
+
+    Args:
+      out: output folder (created).
+      n: particles in the two-block scene (≥ 2).
+      dt: time step (finite, > 0).
+      n_hetero: particles in the heterogeneous scene (≥ 1).
+      quiet: print nothing.
+
+    Returns:
+      The report written to ``errors.json`` (a dict: n, dt, and per case the wall time and
+      the max-norm errors of X, U, U_free and Γ at each saved time; U and Γ are None at the
+      contact instant, where they jump).
+
+    Raises:
+      ValueError: n < 2, n_hetero < 1, or dt not finite and positive.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

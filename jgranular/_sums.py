@@ -18,10 +18,24 @@ def segmented_cumsum(x, starts):
     Two levels of sequential, Kahan-compensated scans: inside chunks of c ≈ sqrt(n) elements
     (one scan over the c columns, vectorised over the chunks), then across the chunks (a scan
     over the n/c chunk totals) for what flows into each chunk from its left. One plain running
-    sum over a pool of k elements is off by up to k·eps of the pool's magnitude (float32, a
-    pool of 1e5 particles: Γ off by 3e-4, 1e-3 of |Γ|); this is off by a few eps. Restarts
-    stay exact; ~2·sqrt(n) scan iterations instead of n, each one vector operation (also
-    under ``vmap`` over frames or ensembles).
+    sum over a segment of k elements is off by up to k·eps of the segment's magnitude; this
+    is off by a few eps of Σ|x| over the segment (``tests/test_sums.py`` checks it against
+    ``math.fsum``). Restarts stay exact; ~2·sqrt(n) scan iterations instead of n, each one
+    vector operation (also under ``vmap`` over frames or ensembles).
+
+    Args:
+      x: values [n], floating point.
+      starts: bool [n]; True where a segment starts (element 0 always starts one).
+
+    Returns:
+      [n], dtype of ``x``: ``out[i] = Σ x[s..i]``, s the start of i's segment.
+
+    Example:
+      >>> import jax.numpy as jnp
+      >>> from jgranular._sums import segmented_cumsum
+      >>> x = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0])
+      >>> segmented_cumsum(x, jnp.array([False, False, True, False, False])).tolist()
+      [1.0, 3.0, 3.0, 7.0, 12.0]
     """
     n = x.shape[-1]
     c = 1 << ((max(n, 1).bit_length() + 1) // 2)  # a power of two near sqrt(n)

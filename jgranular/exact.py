@@ -40,7 +40,26 @@ def _check_closed_form(alpha, t_star):
 
 
 def contact_time(alpha, t_star, gap):
-    """First time the blocks touch: D(t_c) = g/2, or inf when they never do."""
+    """First time the two blocks touch: D(t_c) = g/2, or inf when they never do.
+
+    Args:
+      alpha: the force's magnitude α ≥ 0.
+      t_star: the switching time t* ≥ 0 (inf: never switches).
+      gap: the gap g between the blocks (0 or less: they touch at t = 0).
+
+    Returns:
+      t_c as a float: sqrt(g/α) if that is ≤ t*, else 2t* − sqrt(2t*² − g/α), or inf.
+
+    Raises:
+      ValueError: α < 0 or t* < 0 (outside the closed form's assumptions), or NaN.
+
+    Example:
+      >>> import jgranular as jg
+      >>> round(jg.exact.contact_time(0.5, 1.0, 0.2048), 6)
+      0.64
+      >>> jg.exact.contact_time(0.5, 0.5, 0.3)  # the free paths turn back first
+      inf
+    """
     _check_closed_form(alpha, t_star)
     if gap <= 0:
         return 0.0
@@ -54,7 +73,25 @@ def contact_time(alpha, t_star, gap):
 
 
 def release_time(alpha, t_star, gap, memory="adhesion"):
-    """When the stuck blocks separate: 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian)."""
+    """When the stuck blocks separate: 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian).
+
+    Args:
+      alpha, t_star, gap: as in :func:`contact_time`.
+      memory: "adhesion" or "lagrangian".
+
+    Returns:
+      The release time as a float; inf when the blocks never touch or t* = inf.
+
+    Raises:
+      ValueError: as :func:`contact_time`.
+
+    Example:
+      >>> import jgranular as jg
+      >>> jg.exact.release_time(0.5, 1.0, 0.2048)
+      2.0
+      >>> round(jg.exact.release_time(0.5, 1.0, 0.2048, "lagrangian"), 4)
+      3.2611
+    """
     if math.isinf(contact_time(alpha, t_star, gap)) or math.isinf(t_star):
         return math.inf
     if memory == "adhesion":
@@ -88,7 +125,24 @@ def _blocks(scene, x_switch):
 
 
 def block_gap(scene, x_switch=0.0):
-    """The gap g between the two blocks of ``scene`` (cell edge to cell edge)."""
+    """The gap g between the two blocks of ``scene`` (cell edge to cell edge).
+
+    Args:
+      scene: two blocks of equal mass on either side of ``x_switch``.
+      x_switch: the force's switch point, the centre of the gap.
+
+    Returns:
+      g as a float.
+
+    Raises:
+      ValueError: no particle on one side, unequal masses, or a gap not centred on
+        ``x_switch``.
+
+    Example:
+      >>> import jgranular as jg
+      >>> round(jg.exact.block_gap(jg.two_blocks(20, gap=0.3)), 6)
+      0.3
+    """
     return float(_blocks(scene, x_switch)[1])
 
 
@@ -108,11 +162,20 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
       t: times [T].
       memory: "adhesion" or "lagrangian".
 
-    >>> import jgranular as jg
-    >>> s = jg.two_blocks(100)
-    >>> ex = jg.exact.two_blocks(s, jg.SwitchingForce(0.5, 1.0), [0.0, 3.0])
-    >>> round(float(ex.X[1, 0] - ex.X[0, 0]), 4)
-    0.1024
+    Returns:
+      A :class:`jgranular.Trajectory` of numpy float64 arrays: t [T], X, U, U_free, Gamma
+      [T, n]. At t = t_c, U and Γ are the right limits.
+
+    Raises:
+      ValueError: an unknown ``memory``, a scene that is not two equal blocks centred on the
+        switch point, or α < 0, t* < 0.
+
+    Example:
+      >>> import jgranular as jg
+      >>> s = jg.two_blocks(100)
+      >>> ex = jg.exact.two_blocks(s, jg.SwitchingForce(0.5, 1.0), [0.0, 3.0])
+      >>> round(float(ex.X[1, 0] - ex.X[0, 0]), 4)  # g/2 − α(3 − 2t*)²/2, after the release
+      -0.1476
     """
     if memory not in ("adhesion", "lagrangian"):
         raise ValueError(f"memory must be 'adhesion' or 'lagrangian', got {memory!r}")
@@ -151,8 +214,8 @@ def heterogeneous(scene, t, *, alpha=0.5):
     """Exact solution of the paper's heterogeneous scene (ρ_0 = 0.8ρ*_0 on [0, 1]).
 
     Force +α for x < ½, −α for x > ½ (use ``SwitchingForce(alpha, inf, x_switch=0.5)``).
-    Since ρ_0/ρ*_0 = 0.8, the labels y (initial positions) with |y − ½| ≤ a, a = min(2.5αt², ½),
-    form the congested zone [½ − 0.8a, ½ + 0.8a], where ρ = ρ*, U = 0 and X = ½ + 0.8(y − ½);
+    Since ρ_0/ρ*_0 = 0.8, the labels y (initial positions) with ``|y − ½| ≤ a``,
+    a = min(2.5αt², ½), form the congested zone [½ − 0.8a, ½ + 0.8a], where ρ = ρ*, U = 0 and X = ½ + 0.8(y − ½);
     the others translate freely, X = y ± αt²/2. Inside the zone
     Γ = −αt·min(F(y) − F(½ − a), F(½ + a) − F(y)), F the cumulative mass. With α = ½ the zone
     is [½ − t², ½ + t²], fully congested at t = sqrt(0.4) on [0.1, 0.9].
@@ -161,6 +224,19 @@ def heterogeneous(scene, t, *, alpha=0.5):
       scene: from :func:`jgranular.heterogeneous`.
       t: times [T].
       alpha: force magnitude (the paper: 0.5).
+
+    Returns:
+      A :class:`jgranular.Trajectory` of numpy float64 arrays: t [T], X, U, U_free, Gamma
+      [T, n].
+
+    Example:
+      At t = 0.5 the zone is [¼, ¾]; the particle nearest ½ is in it and at rest:
+
+      >>> import jgranular as jg
+      >>> s = jg.heterogeneous(100)
+      >>> ex = jg.exact.heterogeneous(s, [0.5])
+      >>> float(ex.U[0, 50]), bool(ex.Gamma[0, 50] < 0)
+      (0.0, True)
     """
     t = np.atleast_1d(np.asarray(t, float))[:, None]
     y = np.asarray(scene.X0, float)

@@ -489,8 +489,8 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
       seed: seed of the random starts.
       start_batch: starts run ``start_batch`` at a time under ``vmap`` (``lax.map``'s
         ``batch_size``); None: all at once. The default 1 runs them one after another: a
-        batch iterates until its slowest start stops, and 4 starts took 0.59 s batched
-        against 0.36 s one by one (N = 200, Levenberg–Marquardt, ``benchmarks/bench_fit.py``).
+        batch iterates until its slowest start stops (``benchmarks/bench_fit.py`` compares
+        the two).
       maxiter: most solver steps per start; None: 50 (Gauss–Newton, Levenberg–Marquardt),
         100 (L-BFGS), 500 (Adam, or any method object).
       xtol: stop when no θ coordinate of the proposed step exceeds it.
@@ -592,8 +592,8 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
     """The fit's loss (mean squared residual) on a grid of (α, t*), for landscape plots.
 
     The other leaves of ``force`` (``x_switch``) and the scene are held fixed. The grid
-    points are simulated 16 at a time (``lax.map`` over ``vmap``-ed batches: a batch of
-    fixed-length simulations costs 0.56–0.71× as many single runs, ``bench_simulation.py``).
+    points are simulated 16 at a time (``lax.map`` over ``vmap``-ed batches, cheaper than as
+    many single runs: ``benchmarks/bench_simulation.py``).
 
     Args:
       scene: the initial state.

@@ -8,8 +8,8 @@
   system tools needed).
 
 >>> import jgranular as jg, jgranular.plot as jplot
->>> s = jg.two_blocks(200); f = jg.SwitchingForce(0.5, 1.0)
->>> traj = jg.simulate(s, f, 3.0, 0.01, save_at=[1.0, 3.0])
+>>> s = jg.two_blocks(20); f = jg.SwitchingForce(0.5, 1.0)
+>>> traj = jg.simulate(s, f, 3.0, 0.1, save_at=[1.0, 3.0])
 >>> fig = jplot.eulerian_panels(traj, s, exact=jg.exact.two_blocks(s, f, traj.t))
 """
 
@@ -163,9 +163,11 @@ def trajectory_fan(traj, *, every=None, labels=None, exact=None, ax=None, title=
       The matplotlib Figure.
 
     >>> import jgranular as jg, jgranular.plot as jplot
-    >>> s = jg.two_blocks(100); f = jg.SwitchingForce(0.5, 1.0)
-    >>> traj = jg.simulate(s, f, 3.0, 0.05, save_at=[0.5, 1, 1.5, 2, 2.5, 3])
-    >>> fig = jplot.trajectory_fan(traj, every=10, labels=s.X0 > 0)
+    >>> s = jg.two_blocks(20); f = jg.SwitchingForce(0.5, 1.0)
+    >>> traj = jg.simulate(s, f, 3.0, 0.1, save_at=[0.5, 1, 1.5, 2, 2.5, 3])
+    >>> fig = jplot.trajectory_fan(traj, every=2, labels=s.X0 > 0)
+    >>> len(fig.axes)
+    1
     """
     t = np.asarray(traj.t)
     X = np.asarray(traj.X)
@@ -223,7 +225,7 @@ def density_on_grid(traj, scene, x, *, relative=False):
       numpy float64 array [T, nx] ([nx] for a single frame).
 
     >>> import jgranular as jg, jgranular.plot as jplot, numpy as np
-    >>> s = jg.two_blocks(100)
+    >>> s = jg.two_blocks(20)
     >>> traj = jg.simulate(s, jg.SwitchingForce(0.5, 1.0), 1.0, 0.1, save_at=[1.0])
     >>> jplot.density_on_grid(traj, s, np.linspace(-1, 1, 5)).shape
     (2, 5)
@@ -276,8 +278,8 @@ def density_image(traj, scene, *, nx=400, xlim=None, relative=False, ax=None, ti
       The matplotlib Figure.
 
     >>> import jgranular as jg, jgranular.plot as jplot, numpy as np
-    >>> s = jg.two_blocks(100); f = jg.SwitchingForce(0.5, 1.0)
-    >>> traj = jg.simulate(s, f, 3.0, 0.05, save_at=np.linspace(0.1, 3, 30))
+    >>> s = jg.two_blocks(20); f = jg.SwitchingForce(0.5, 1.0)
+    >>> traj = jg.simulate(s, f, 3.0, 0.1, save_at=np.linspace(0.1, 3, 30))
     >>> fig = jplot.density_image(traj, s, nx=100)
     """
     t = np.asarray(traj.t)
@@ -304,7 +306,7 @@ def animate(traj, scene, path, *, exact=None, fps=10, every=1, xlim=None, dpi=72
 
     Needs only matplotlib and pillow (a matplotlib dependency; the same route as
     ``matplotlib.animation.PillowWriter``), no ffmpeg or ImageMagick. The axes are drawn once
-    and each frame redraws only the data (blitting), a few tens of ms per frame at n = 2000.
+    and each frame redraws only the data (blitting).
 
     Args:
       traj: Trajectory with t [T] and X, U, Gamma [T, n].
@@ -321,9 +323,11 @@ def animate(traj, scene, path, *, exact=None, fps=10, every=1, xlim=None, dpi=72
       The path written (a ``pathlib.Path``).
 
     >>> import jgranular as jg, jgranular.plot as jplot, numpy as np, tempfile, os
-    >>> s = jg.two_blocks(50); f = jg.SwitchingForce(0.5, 1.0)
+    >>> s = jg.two_blocks(20); f = jg.SwitchingForce(0.5, 1.0)
     >>> traj = jg.simulate(s, f, 3.0, 0.1, save_at=np.linspace(0.5, 3, 6))
     >>> path = jplot.animate(traj, s, os.path.join(tempfile.mkdtemp(), "blocks.gif"))
+    >>> path.suffix, path.stat().st_size > 0
+    ('.gif', True)
     """
     import matplotlib.pyplot as plt
     from matplotlib.backends.backend_agg import FigureCanvasAgg

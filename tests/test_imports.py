@@ -7,6 +7,7 @@ an import added to dodge a cycle at run time is caught too.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import jgranular
@@ -79,3 +80,16 @@ def test_inverse_no_longer_exports_the_cli():
     from jgranular import inverse
 
     assert "cli_fit" not in inverse.__all__ and not hasattr(inverse, "cli_fit")
+
+
+def test_the_api_reference_lists_the_whole_front_door():
+    # every name jgranular/__init__.py exports is documented in docs/api.rst (Sphinx builds
+    # it with warnings as errors in .ci/run)
+    tree = ast.parse((PACKAGE / "__init__.py").read_text())
+    names = {a.asname or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+             for a in n.names}
+    api = (PACKAGE.parent / "docs" / "api.rst").read_text()
+    documented = set(re.findall(r"\.\. auto(?:function|class|data)?:: (\w+)", api))
+    documented |= {m.split(".")[-1] for m in re.findall(r"\.\. automodule:: ([\w.]+)", api)}
+    assert len(names) > 15
+    assert names <= documented, f"not in docs/api.rst: {sorted(names - documented)}"
