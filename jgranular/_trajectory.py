@@ -21,8 +21,9 @@ class Trajectory:
     Attributes:
       t: save times [T] (t[0] = 0).
       X: positions [T, n].
-      U: velocities [T, n]: the velocity just after t (see ``docs/model.md`` for when this
-        right limit is exact at a contact instant).
+      U: velocities [T, n]: the right limit (the velocity just after t), except at a saved
+        time at which a contact is made exactly: there round-off decides the pools and U
+        (and Gamma) may lie anywhere within the jump (``docs/model.md`` §5).
       U_free: free velocities U0 + ∫ f ds [T, n].
       Gamma: adhesion potential at the right cell edges [T, n]; 0 off congested pools and at
         every free edge of a congested pool. A pool resting on a left wall is summed from its

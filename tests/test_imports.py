@@ -45,7 +45,7 @@ def test_the_graph_is_read():
     g = _graph()
     # a parser that found nothing would pass every check below
     assert {"_commands", "_io"} <= g["_cli"] | g["_commands"]
-    assert "_projection" in g["_simulate"] and "_pav" in g["_projection"]
+    assert "_memory" in g["_simulate"] and "_pav" in g["_projection"]
 
 
 def test_no_library_module_imports_the_command_line():
