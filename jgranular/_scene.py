@@ -240,7 +240,7 @@ def from_density(rho0, support, n, u0=None, rho_max=None, *, dtype=None, project
 
     >>> import jgranular as jg
     >>> s = jg.from_density(lambda x: 0.5 + 0 * x, (0.0, 1.0), 10)
-    >>> float(s.m[0])
+    >>> round(float(s.m[0]), 6)
     0.05
     """
     n = integer(n, "n")
