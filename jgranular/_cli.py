@@ -13,7 +13,7 @@ import argparse
 import os
 import sys
 
-from . import _commands
+from . import _cache, _commands
 from ._commands import UsageError as UsageError
 from ._io import atomic_write as atomic_write  # kept importable from here (older callers)
 
@@ -80,6 +80,8 @@ def main(argv=None):
     args = None
     try:
         args = parser.parse_args(argv)
+        if args.command != "bench":  # benchmarks time compilation: no cache for them
+            _cache.enable_compilation_cache()
         getattr(_commands, _RUNS[args.command])(args)
     except UsageError as e:
         print(_one_line(str(e)), file=sys.stderr)
