@@ -66,3 +66,44 @@ def test_sharded_over_two_cpu_devices_equals_unsharded():
                          timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "OK" in out.stdout
+
+
+@pytest.fixture
+def lockstep_on_cpu(monkeypatch):
+    """Make the vmapped kernel take the lockstep path that runs off CPU (``lax.platform_dependent``
+    picks the serial-rows kernel on CPU); counts the lockstep kernel's traces."""
+    from jgranular import _pav
+
+    traced = []
+
+    def lockstep(y, w, start, with_weights):
+        traced.append(y.shape)
+        return _pav._lockstep_rows(y, w, start, with_weights=with_weights)
+
+    def fresh():
+        _pav._batched_fn.cache_clear()
+        jax.clear_caches()
+
+    fresh()
+    monkeypatch.setattr(_pav, "_batched_auto", lockstep)
+    yield traced
+    monkeypatch.undo()
+    fresh()
+
+
+@pytest.mark.parametrize("memory", ["adhesion", "lagrangian"])
+def test_vmapped_simulate_on_the_lockstep_kernel(lockstep_on_cpu, memory):
+    scene = jg.heterogeneous(120)
+    forces = _forces(3)
+
+    def fn(f):
+        return jg.simulate(scene, f, 0.8, 0.01, save_at=[0.4, 0.8], memory=memory).X
+
+    batched = jg.ensemble(fn, forces)
+    assert lockstep_on_cpu, "the lockstep kernel was not traced"
+    assert (3, 120) in lockstep_on_cpu  # the [B, n] rows of the projection
+    for i in range(3):  # one member at a time: the single-system serial kernel
+        f = jax.tree_util.tree_map(lambda x, i=i: x[i], forces)
+        np.testing.assert_allclose(batched[i], fn(f), rtol=0, atol=1e-13)
+    # the members are apart, so equal results are not equal by accident
+    assert float(jnp.max(jnp.abs(batched[0, -1] - batched[-1, -1]))) > 1e-3
