@@ -20,8 +20,35 @@ from jgranular._cli import atomic_write
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def code_version():
+    """The code a result describes: git commit, whether the tree had uncommitted changes
+    (``dirty``), the commit's date, and the UTC time of the run. ``commit`` is None outside
+    a git checkout."""
+    import datetime
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args):
+        try:
+            r = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                               timeout=30)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    # the results themselves do not make the code dirty
+    status = git("status", "--porcelain", "--untracked-files=no", "--", "jgranular",
+                 "benchmarks", ":(exclude)benchmarks/results")
+    return {"commit": git("rev-parse", "HEAD"),
+            "commit_date": git("log", "-1", "--format=%cI"),
+            "dirty": None if status is None else bool(status),
+            "run_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
 def machine_info(**extra_versions):
-    """CPU model, core count, platform, library versions, x64 flag, 1-min load at the start.
+    """CPU model, core count, platform, library versions, x64 flag, 1-min load at the start,
+    and the code version (:func:`code_version`: git commit, dirty flag, dates).
 
     ``platform.processor()`` is empty on some Linux boxes; the model name then comes from
     /proc/cpuinfo. ``extra_versions``: {name: module} of further libraries to record.
@@ -45,14 +72,17 @@ def machine_info(**extra_versions):
         info["load_avg_1min_at_start"] = os.getloadavg()[0]
     except OSError:
         pass
+    info["code"] = code_version()
     return info
 
 
 def describe(info):
     """One line for the top of a benchmark's output."""
     load = info.get("load_avg_1min_at_start", "?")
+    code = info.get("code") or {}
+    commit = (code.get("commit") or "?")[:10] + ("+dirty" if code.get("dirty") else "")
     return (f"machine: {info['cpu_model']} | {info['os_cpu_count']} cores | jax {info['jax']} "
-            f"({info['jax_backend']}) | numpy {info['numpy']} | load {load}")
+            f"({info['jax_backend']}) | numpy {info['numpy']} | load {load} | commit {commit}")
 
 
 def wall_times(fn, repeats):
