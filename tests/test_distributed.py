@@ -26,7 +26,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _run_two_processes(tmp_path, nproc=2):
+def _run_two_processes(tmp_path, nproc=2, retry=True):
     port = _free_port()
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(HERE), str(ROOT), os.environ.get("PYTHONPATH", "")]))
@@ -54,6 +54,9 @@ def _run_two_processes(tmp_path, nproc=2):
             log.seek(0)
             texts.append(log.read())
             log.close()
+    if any(p.returncode for p in procs) and retry and any(
+            "address already in use" in t.lower() for t in texts):
+        return _run_two_processes(tmp_path, nproc, retry=False)  # the free port was taken
     for i, p in enumerate(procs):
         assert p.returncode == 0, f"process {i} exited {p.returncode}:\n{texts[i][-3000:]}"
     return [dict(np.load(o)) for o in outs]
