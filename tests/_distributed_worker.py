@@ -26,9 +26,29 @@ def main(port, pid, nproc, out):
 
         fn, forces, scenes = case()
         X, v = jg.ensemble(fn, forces, scenes, mesh="auto")
-        np.savez(out, X=np.asarray(X), v=np.asarray(v), process_count=jax.process_count(),
-                 devices=len(jax.devices()), local_devices=len(jax.local_devices()),
-                 addressable=X.is_fully_addressable)
+        # inputs given as global arrays (each process holds its slice only), B = 4
+        mesh = jg.batch_mesh()
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+
+        def global_array(x):
+            return jax.make_array_from_callback((4,) + x.shape[1:], sharding,
+                                                lambda idx: x[:4][idx])
+
+        g_forces, g_scenes = jax.tree_util.tree_map(global_array, (forces, scenes))
+        X4, _ = jg.ensemble(fn, g_forces, g_scenes, mesh=mesh)
+        try:  # 5 members on 2 devices cannot be padded without gathering them
+            jg.ensemble(fn, jax.tree_util.tree_map(
+                lambda x: jax.make_array_from_callback((6,) + x.shape[1:], sharding,
+                                                       lambda idx: np.concatenate(
+                                                           [x, x[-1:]])[idx])[:5], forces),
+                scenes, mesh=mesh)
+            ragged = "no error"
+        except ValueError as e:
+            ragged = str(e)
+        np.savez(out, X=np.asarray(X), v=np.asarray(v), X4=np.asarray(X4),
+                 process_count=jax.process_count(), devices=len(jax.devices()),
+                 local_devices=len(jax.local_devices()), addressable=X.is_fully_addressable,
+                 ragged=ragged)
     finally:
         jax.distributed.shutdown()
 

@@ -74,6 +74,9 @@ def test_two_processes_equal_one(tmp_path):
         # members are independent and run the same kernels: equal to round-off (measured: 0)
         np.testing.assert_allclose(r["X"], np.asarray(X1), rtol=0, atol=1e-13)
         np.testing.assert_allclose(r["v"], np.asarray(U1), rtol=0, atol=1e-13)
+        # global jax.Array inputs: taken as they are
+        np.testing.assert_allclose(r["X4"], np.asarray(X1)[:4], rtol=0, atol=1e-13)
+        assert "multiple of the mesh size" in str(r["ragged"]), str(r["ragged"])
     # the members differ from each other, so a mix-up of slices could not pass
     assert np.min(np.abs(np.diff(np.asarray(X1)[:, -1], axis=0)).max(axis=-1)) > 1e-3
 
