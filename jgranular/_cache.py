@@ -11,8 +11,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
-
 __all__ = ["default_cache_dir", "enable_compilation_cache"]
 
 #: set to anything but "" or "0" to keep the CLI from using the persistent cache
@@ -44,6 +42,8 @@ def enable_compilation_cache(path=None):
     """
     if os.environ.get(NO_CACHE_ENV, "") not in ("", "0"):
         return None
+    import jax  # here, not at the top: the CLI imports this module before it needs jax
+
     current = jax.config.jax_compilation_cache_dir
     if current:
         return Path(current)
