@@ -41,6 +41,7 @@ from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular import _pav  # noqa: E402
+from jgranular._projection import compressed_map, isotonic_with_pools  # noqa: E402
 
 REPS_IN = 20  # calls per program in the in-program timings
 
@@ -184,11 +185,116 @@ def sync_dispatch_timings(sizes):
     return {int(k): v for k, v in json.loads(res.stdout.strip().splitlines()[-1]).items()}
 
 
+def paired_ratios(fns, ref, rounds=15, min_time=0.01):
+    """Like ``timeit_interleaved``, plus each thunk's median over rounds of its time divided
+    by ``ref``'s time in the same round (the ratio the shared machine's load drifts least)."""
+    names = list(fns)
+    for f in fns.values():
+        jax.block_until_ready(f())
+    samples = {k: [] for k in names}
+    for r in range(rounds):
+        for k in names[r % len(names):] + names[:r % len(names)]:
+            f, c, start = fns[k], 0, time.perf_counter()
+            while True:
+                jax.block_until_ready(f())
+                c += 1
+                if time.perf_counter() - start >= min_time:
+                    break
+            samples[k].append((time.perf_counter() - start) / c)
+    med = {k: statistics.median(v) for k, v in samples.items()}
+    ratio = {k: statistics.median(a / b for a, b in zip(samples[k], samples[ref]))
+             for k in names}
+    return med, ratio
+
+
+def kept_fraction(y, chunk=_pav._CHUNK):
+    """Fraction of the chunks that ``_pav._serial_skip`` hands to the kernel (numpy)."""
+    n = y.size
+    r = -(-n // chunk)
+    Y = np.pad(y, (0, r * chunk - n), mode="edge").reshape(r, chunk)
+    inc = np.all(Y[:, 1:] > Y[:, :-1], axis=1)
+    left = np.r_[-np.inf, np.maximum.accumulate(Y.max(1))[:-1]]
+    right = np.r_[np.minimum.accumulate(Y.min(1)[::-1])[::-1][1:], np.inf]
+    return float(1 - np.mean(inc & (left < Y[:, 0]) & (Y[:, -1] < right)))
+
+
+def next_step_data(scene, force, dt, k):
+    """The Z - X̃ that the stepper projects at step k + 1 (after k steps of ``jg.simulate``,
+    exact quadrature): S + h·U_free + dZ."""
+    t = k * dt
+    traj = jg.simulate(scene, force, t, dt, save_at=[t], outputs=("X", "U_free"))
+    X, Uf = traj.X[-1], traj.U_free[-1]
+    Xt = compressed_map(scene.m, scene.rho_max)
+    _, dZ = force.step(jnp.asarray(t), jnp.asarray(dt), X, Uf, "exact")
+    return np.asarray(X - Xt + dt * Uf + dZ), np.asarray(scene.m)
+
+
+def step_data_cases(quick):
+    n = 10_000 if quick else 100_000
+    het = jg.heterogeneous(n, dtype=jnp.float64)
+    fh = jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5)
+    tb = jg.two_blocks(200 if quick else 2000, dtype=jnp.float64)
+    ft = jg.SwitchingForce(0.5, 1.0)
+    trap = jg.from_density(lambda x: 0.3 + 0 * x, (-1.0, 1.0), n, dtype=jnp.float64)
+    ftr = jg.FunctionForce(lambda t, x, p: -p * x, 1.0)
+    cases = [(f"heterogeneous N={n}, step {k + 1} of dt 1e-2", het, fh, 1e-2, k)
+             for k in (4, 24, 49)]
+    cases += [(f"two blocks N={tb.n}, t = {t}", tb, ft, 1e-3, int(round(t / 1e-3)))
+              for t in (0.8, 1.5, 2.5)]
+    # a dilute scene that congests progressively: everything reaches x = 0 near t = π/2
+    cases += [(f"harmonic trap N={n}, ρ0 = 0.3, t = {t}", trap, ftr, 1e-2, int(round(t / 1e-2)))
+              for t in (0.5, 1.0, 1.4, 2.0)]
+    return cases
+
+
+def step_data_rows(quick):
+    """The projection on the data the stepper really projects, against scipy (same data)."""
+    fwd = jax.jit(lambda y, w: isotonic_with_pools(y, w))
+    plain = jax.jit(lambda y, w: _pav._serial_single(y, w, None, False, skip=False))
+    rows = []
+    print("\nthe stepper's own data (Z − X̃ before a step's projection), float64 unless "
+          "said; ratio = median over rounds of time / scipy's time in the round")
+    print(f"{'case':44s} {'pools':>7s} {'kept':>6s} {'scipy µs':>9s} {'jg':>6s} "
+          f"{'plain':>6s} {'jg f32':>7s}")
+    for name, scene, force, dt, k in step_data_cases(quick):
+        Z, m = next_step_data(scene, force, dt, k)
+        ref = scipy_iso(Z, weights=m)
+        Zj, mj = jnp.asarray(Z), jnp.asarray(m)
+        Z32, m32 = Zj.astype(jnp.float32), mj.astype(jnp.float32)
+        S, ids = fwd(Zj, mj)
+        err = float(np.max(np.abs(np.asarray(S) - ref.x)))
+        same_pools = bool(np.array_equal(np.flatnonzero(np.diff(np.asarray(ids))) + 1,
+                                         ref.blocks[1:-1]))
+        assert err <= 1e-12 * max(1.0, np.max(np.abs(Z))), err
+        err32 = float(np.max(np.abs(np.asarray(fwd(Z32, m32)[0], np.float64) - ref.x)))
+        med, ratio = paired_ratios({
+            "scipy": lambda: scipy_iso(Z, weights=m).x, "jg": lambda: fwd(Zj, mj),
+            "plain": lambda: plain(Zj, mj), "jg_f32": lambda: fwd(Z32, m32)}, "scipy")
+        row = {"kind": "step_data", "case": name, "n": int(Z.size),
+               "pools": int(ref.blocks.size - 1), "kept_chunk_fraction": kept_fraction(Z),
+               "seconds": med, "ratio_to_scipy": ratio, "max_abs_err_vs_scipy": err,
+               "same_pools_as_scipy": same_pools, "max_abs_err_f32_vs_scipy_f64": err32}
+        rows.append(row)
+        print(f"{name:44s} {row['pools']:7d} {row['kept_chunk_fraction']:6.3f} "
+              f"{med['scipy'] * 1e6:9.1f} {ratio['jg']:6.2f} {ratio['plain']:6.2f} "
+              f"{ratio['jg_f32']:7.2f}")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--sizes", help=argparse.SUPPRESS)  # the synchronous-dispatch child
+    ap.add_argument("--only", choices=("step",),
+                    help="step: only the stepper's own data (projection_step.json)")
     args = ap.parse_args(argv)
+    if args.only == "step":
+        info = machine_info()
+        print(describe(info) + ", float64")
+        rows = step_data_rows(args.quick)
+        info["load_avg_1min_at_end"] = os.getloadavg()[0]
+        print(f"wrote {write_results('projection_step', args.quick, {'machine': info, 'rows': rows})}")
+        return
     if os.environ.get(_SYNC_CHILD):
         print(json.dumps(per_call_fwd_vjp([int(n) for n in args.sizes.split(",")])))
         return
@@ -198,7 +304,10 @@ def main(argv=None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # jaxopt: "no longer maintained"
         from jaxopt.isotonic import isotonic_l2_pav
-    from sklearn.isotonic import isotonic_regression as sk_iso
+    try:
+        from sklearn.isotonic import isotonic_regression as sk_iso
+    except ImportError:  # optional: the row is left out
+        sk_iso = None
 
     jg_fwd = jax.jit(jg.isotonic_regression)
     jg_vjp = jax.jit(jax.grad(lambda y, w: jnp.vdot(jg.isotonic_regression(y, w), y)))
@@ -236,7 +345,8 @@ def main(argv=None):
             "jgranular forward, in-program": lambda: fwd_in(yj, wj),
             "jgranular VJP, in-program": lambda: vjp_in(yj, wj),
             "host backend pav_scipy (pure_callback)": lambda: host(yj, wj),
-            "sklearn isotonic_regression": lambda: sk_iso(y, sample_weight=w),
+            **({} if sk_iso is None else {
+                "sklearn isotonic_regression": lambda: sk_iso(y, sample_weight=w)}),
             "naive lax.while_loop PAV (jit)": lambda: naive(yj, wj),
             "naive single-loop PAV (jit)": lambda: naive1(yj, wj)})
         for k in ("jgranular forward, in-program", "jgranular VJP, in-program"):
@@ -299,6 +409,8 @@ def main(argv=None):
             print(f"B={B:5d} {name:50s} {t * 1e3:9.2f} ms {t / t_loop:7.2f}")
         print(f"        naive vmap / jgranular vmap = {t_naive / t_jg:.0f}× (nested loop), "
               f"{t_naive1 / t_jg:.0f}× (single loop)")
+    rows += step_data_rows(args.quick)
+    info["load_avg_1min_at_end"] = os.getloadavg()[0]
     path = write_results("projection", args.quick, {"machine": info, "rows": rows})
     print(f"wrote {path}")
 

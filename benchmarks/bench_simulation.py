@@ -37,6 +37,7 @@ Writes ``benchmarks/results/simulation.json`` (``simulation_quick.json`` with --
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -482,11 +483,134 @@ def report(res):
               f"{TARGETS['grad_over_forward_max']}×)  {ok}")
 
 
+# --------------------------------------------------------------------------------------------
+# at scale: the same scene and steps in jgranular (float64 and float32) and in numpy + scipy
+
+
+def compressed_map_rho(m, rho_max):
+    """X̃ of ``jg.compressed_map`` for per-particle ρ* (numpy)."""
+    width = m / rho_max
+    Xt = np.concatenate([[0.0], np.cumsum(0.5 * (width[1:] + width[:-1]))])
+    return Xt - 0.5 * Xt[-1]
+
+
+def numpy_loop(m, rho_max, X0, U0, t0s, hs, force_step, keep_steps):
+    """Adhesion scheme in numpy + scipy, ``force_step(t0, h, X, Uf) -> (dU, dZ)`` (numpy);
+    returns the positions after each step in ``keep_steps`` (an index set)."""
+    Xt = compressed_map_rho(m, rho_max)
+    S, Uf, out = X0 - Xt, U0.copy(), []
+    for j in range(t0s.size):
+        dU, dZ = force_step(t0s[j], hs[j], S + Xt, Uf)
+        S = isotonic_regression(S + hs[j] * Uf + dZ, weights=m).x
+        Uf = Uf + dU
+        if j in keep_steps:
+            out.append(S + Xt)
+    return np.stack(out)
+
+
+def switching_np(alpha, t_star, x_switch):
+    def step(t0, h, X, Uf):  # the "exact" quadrature of jg.SwitchingForce
+        a = alpha * np.where(X < x_switch, 1.0, -1.0)
+        tau = min(max(t0 + h - t_star, 0.0), h)
+        return a * (h - 2 * tau), a * (0.5 * h * h - tau * tau)
+    return step
+
+
+def trap_np(k):
+    def step(t0, h, X, Uf):  # jg.FunctionForce's "exact" quadrature: the midpoint rule
+        f = -k * (X + 0.5 * h * Uf)
+        return h * f, 0.5 * h * h * f
+    return step
+
+
+def scale_cases(quick):
+    n_het = 10_000 if quick else 100_000
+    n_tb = 200 if quick else 2000
+    k = 1.0
+    return [
+        ("heterogeneous", f"jg.heterogeneous({n_het}), SwitchingForce(0.5, inf, x_switch=0.5)",
+         lambda dt: jg.heterogeneous(n_het, dtype=dt),
+         jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5), switching_np(0.5, np.inf, 0.5),
+         1e-2, 0.5, [0.5]),
+        ("two_blocks", f"jg.two_blocks({n_tb}), SwitchingForce(0.5, 1.0)",
+         lambda dt: jg.two_blocks(n_tb, dtype=dt), jg.SwitchingForce(0.5, 1.0),
+         switching_np(0.5, 1.0, 0.0), 1e-3, 3.0, [0.64, 1.0, 1.5, 2.0, 3.0]),
+        # dilute (ρ = 0.3 ρ*) in a harmonic trap: everything reaches x = 0 near t = π/2,
+        # so the congested block at the centre grows from nothing to all particles
+        ("harmonic_trap", f"jg.from_density(0.3 on [-1, 1], {n_het}), trap -{k}·x",
+         lambda dt: jg.from_density(lambda x: 0.3 + 0 * x, (-1.0, 1.0), n_het, dtype=dt),
+         jg.FunctionForce(lambda t, x, p: -p * x, k), trap_np(k), 1e-2, 2.0,
+         [0.5, 1.0, 1.5, 2.0]),
+    ]
+
+
+def scale(quick):
+    """jgranular (float64, float32) against the numpy + scipy loop on the same scenes, steps
+    and save times, in interleaved rounds; ratios are medians of the per-round ratios."""
+    info = machine_info(scipy=scipy)
+    rounds = 3 if quick else 7
+    rows = []
+    print(f"bench_simulation scale{' --quick' if quick else ''}: {describe(info)}")
+    print(f"{'scene':14s} {'N':>7s} {'steps':>6s} {'numpy+scipy':>12s} {'jg float64':>11s} "
+          f"{'jg float32':>11s} {'f64/numpy':>10s} {'f32/f64':>8s} {'max|ΔX| f64':>12s} "
+          f"{'max|ΔX| f32':>12s}")
+    for name, desc, make, force, force_np, dt, T, save_at in scale_cases(quick):
+        sc64, sc32 = make(jnp.float64), make(jnp.float32)
+        save, t0s, hs, slots = step_plan(T, dt, save_at)
+        keep = set(np.flatnonzero(slots >= 0).tolist())
+        m, X0, U0 = (np.asarray(a, float) for a in (sc64.m, sc64.X0, sc64.U0))
+        rho = np.broadcast_to(1.0 if sc64.rho_max is None else np.asarray(sc64.rho_max, float),
+                              m.shape)
+
+        def jg_run(scene):
+            return jg.simulate(scene, force, T, dt, save_at=save_at, outputs=("X",)).X
+
+        fns = {"numpy": lambda: numpy_loop(m, rho, X0, U0, t0s, hs, force_np, keep),
+               "f64": lambda: jg_run(sc64), "f32": lambda: jg_run(sc32)}
+        first = {}
+        for k, f in fns.items():  # the first calls (jgranular's include compilation)
+            t1 = time.perf_counter()
+            block(f())
+            first[k] = time.perf_counter() - t1
+        X_np, X64, X32 = fns["numpy"](), np.asarray(fns["f64"]()), np.asarray(fns["f32"]())
+        samples = {k: [] for k in fns}
+        for r in range(rounds):
+            order = list(fns)[r % 3:] + list(fns)[:r % 3]
+            for k in order:
+                t1 = time.perf_counter()
+                block(fns[k]())
+                samples[k].append(time.perf_counter() - t1)
+        med = {k: statistics.median(v) for k, v in samples.items()}
+        r64 = statistics.median(a / b for a, b in zip(samples["f64"], samples["numpy"]))
+        r32 = statistics.median(a / b for a, b in zip(samples["f32"], samples["f64"]))
+        d64 = float(np.max(np.abs(X64[1:] - X_np)))
+        d32 = float(np.max(np.abs(X32[1:] - X_np)))
+        row = {"scene": name, "description": desc, "n": int(m.size), "dt": dt, "t_final": T,
+               "steps": int(t0s.size), "save_at": save_at, "quadrature": "exact",
+               "outputs": ["X"], "rounds": rounds, "seconds": samples, "median_s": med,
+               "ratio_f64_over_numpy": r64, "ratio_f32_over_f64": r32,
+               "max_abs_dX_f64_vs_numpy": d64, "max_abs_dX_f32_vs_numpy": d32,
+               "first_call_s": first}
+        rows.append(row)
+        print(f"{name:14s} {m.size:7d} {t0s.size:6d} {fmt_s(med['numpy']):>12s} "
+              f"{fmt_s(med['f64']):>11s} {fmt_s(med['f32']):>11s} {r64:10.2f} {r32:8.2f} "
+              f"{d64:12.1e} {d32:12.1e}")
+    info["load_avg_1min_at_end"] = os.getloadavg()[0]
+    path = write_results("simulation_scale", quick, {"machine": info, "rows": rows})
+    print(f"wrote {path}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes, a smoke run (< 30 s)")
+    p.add_argument("--only", choices=("paper", "scale"),
+                   help="only the paper's scene (simulation.json) or only the runs at scale "
+                        "(simulation_scale.json); both by default")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    run(args.quick)
+    if args.only != "scale":
+        run(args.quick)
+    if args.only != "paper":
+        scale(args.quick)
 
 
 if __name__ == "__main__":

@@ -109,18 +109,20 @@ def _wr(a, i, v):
 # ---------------------------------------------------------------------------
 
 
-def _serial_build(y, w, start, row_len=None):
+def _serial_build(y, w, start, row_len=None, length=None):
     """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
 
     ``start`` is None or a bool array of the same length (True: the element
     starts a new segment).  ``row_len`` (static int) adds a barrier at every
-    multiple of it (concatenated rows).  Returns the two buffers in the layout
-    described in the module docstring, with every final block but the last
-    recorded, and the first index and mean of the last block.
+    multiple of it (concatenated rows).  ``length`` (traced int32, >= 1):
+    only the first ``length`` elements are regressed (the rest of the buffers
+    is left as garbage).  Returns the two buffers in the layout described in
+    the module docstring, with every final block but the last recorded, and
+    the first index, mean and weight of the last block.
     """
     n = y.shape[0]
     dt = y.dtype
-    n_i = _I32(n)
+    n_i = _I32(n) if length is None else length
     barriers = start is not None or row_len is not None
 
     def merge_loop(floor, carry):
@@ -195,7 +197,14 @@ def _serial_build(y, w, start, row_len=None):
     return sol, bid, f, S / W, W
 
 
-def _serial_fill(sol, bid, w, f, m, W, with_weights):
+def _kahan(s, c, x):
+    """``s + x`` with Kahan compensation ``c`` (the low-order part lost so far)."""
+    v = x - c
+    t = s + v
+    return t, (t - s) - v
+
+
+def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None):
     """Walk the recorded blocks right to left; write means and block ids (and pool weights).
 
     ``f, m, W``: first index, mean and weight of the last block (not recorded
@@ -205,11 +214,32 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights):
     ``with_weights`` (static) a third buffer gets each element's pool weight;
     without, that buffer is a [1] dummy (XLA does not remove a dead loop
     buffer by itself, so it is kept out of the loop instead).
+
+    ``y`` given (the accurate mode, used below float64): before a block is
+    written, a nested loop re-sums its weight and the weighted residuals
+    ``w (y - m)`` with Kahan compensation, and the block gets ``m + Σw(y-m)/Σw``
+    and the re-summed weight.  The build's running sums are off by up to
+    k·eps of the data's magnitude for a pool of k elements; the residuals are
+    as small as the spread inside the pool and their compensated sum is off by
+    a few eps of it.  ``length``: only the first ``length`` elements are filled.
     """
     n = sol.shape[0]
+    accurate = y is not None
 
     def block_body(c):
         e, f, m, W, j, sol, bid, wsum = c
+        if accurate:
+            def acc_body(c):
+                i, sw, cw, sr, cr = c
+                wi = _rd(w, i)
+                sw, cw = _kahan(sw, cw, wi)
+                sr, cr = _kahan(sr, cr, wi * (_rd(y, i) - m))
+                return i - 1, sw, cw, sr, cr
+
+            z = jnp.zeros((), sol.dtype)
+            _, sw, _, sr, _ = lax.while_loop(lambda c: c[0] >= f, acc_body, (e, z, z, z, z))
+            m = m + sr / sw
+            W = sw
 
         def fill_body(c):
             i, sol, bid, wsum = c
@@ -231,32 +261,120 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights):
     # every element is written; ones, not zeros: a second zeros broadcast would be merged with
     # the one that initialised sol, and XLA would then copy it to get two buffers
     wsum = jnp.ones(n if with_weights else 1, sol.dtype)
-    carry = (_I32(n - 1), f, m, W, _I32(0), sol, bid, wsum)
+    e0 = _I32(n - 1) if length is None else length - 1
+    carry = (e0, f, m, W, _I32(0), sol, bid, wsum)
     _, _, _, _, _, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= 0, block_body, carry)
     return (sol, bid, wsum) if with_weights else (sol, bid)
 
 
-def _serial_flat(y, w, start, row_len=None, with_weights=False):
+def _serial_flat(y, w, start, row_len=None, with_weights=False, accurate=False):
     """Serial PAV of a 1-D sequence (segments split at ``start`` and at
     multiples of ``row_len``).
 
     Returns (solution, descending block ids[, pool weights]); see ``_serial_fill``.
     """
     sol, bid, f, m, W = _serial_build(y, w, start, row_len)
-    return _serial_fill(sol, bid, w, f, m, W, with_weights)
+    return _serial_fill(sol, bid, w, f, m, W, with_weights, y if accurate else None)
 
 
-def _serial_single(y, w, start, with_weights):
-    sol, bid, *wsum = _serial_flat(y, w, start, with_weights=with_weights)
+# Below this length the plain kernel runs (static choice, by shape); above it, a chunk is
+# _CHUNK elements (see ``_serial_skip``).  benchmarks/bench_projection.py times both paths.
+_SKIP_MIN = 4096
+_CHUNK = 32
+# Capacities of the compacted kernel, as fractions of the chunks (static buffer sizes, one
+# branch each); more kept chunks than the largest run the plain kernel on the whole data.
+_SKIP_TIERS = (1 / 8, 1 / 2)
+
+
+def _serial_skip(y, w, with_weights, accurate):
+    """``_serial_single`` without barriers, the serial kernel run only on the chunks of the
+    data that are not already in place.
+
+    The data are cut into chunks of ``_CHUNK`` elements.  A chunk is *clean* when it is
+    strictly increasing, its first element is above every element before it and its last
+    element below every element after it (chunk maxima and minima, and a cumulative
+    max / min over the chunks).  Every element of a clean chunk is then its own pool: the
+    pools left and right of it have means below and above it, so PAV never merges across
+    it, and removing it leaves the pools of the others unchanged (their optimality
+    conditions do not involve it).  Ties are never clean (PAV pools them).  The other
+    chunks are gathered, in order, into a buffer of a few static capacities
+    (``_SKIP_TIERS``, a ``lax.switch``) that the serial kernel regresses up to its dynamic
+    length, and scattered back over the clean values; more kept chunks than the largest
+    capacity run the plain kernel.  A step's data are the previous, sorted state plus a
+    small displacement: the pools that are not singletons are congested blocks, a few
+    long runs of chunks, so most chunks are clean and the cost is a few vectorised passes
+    (``benchmarks/bench_projection.py``: heterogeneous step data, N = 1e5).
+    """
+    n = y.shape[0]
+    c = _CHUNK
+    r = -(-n // c)
+    pad = r * c - n
+    # edge padding: the repeated last value is a tie, so a padded chunk is never clean
+    Y = jnp.pad(y, (0, pad), mode="edge").reshape(r, c)
+    inc = jnp.all(Y[:, 1:] > Y[:, :-1], axis=1)
+    hi, lo = jnp.max(Y, axis=1), jnp.min(Y, axis=1)
+    inf = jnp.full((1,), jnp.inf, y.dtype)
+    left = jnp.concatenate([-inf, lax.cummax(hi)[:-1]])  # max of the chunks before
+    right = jnp.concatenate([lax.cummin(lo, reverse=True)[1:], inf])  # min of those after
+    kept = ~(inc & (left < Y[:, 0]) & (Y[:, -1] < right))
+    kc = jnp.cumsum(kept, dtype=_I32) - kept  # kept chunks before each chunk
+    nk = kc[-1] + kept[-1]
+    length = nk * c - pad * kept[-1]  # the padded last chunk, if kept, is the last one
+    chunk = jnp.arange(r, dtype=_I32)
+
+    def compacted(cap):
+        def run(_):
+            # kept chunk indices in order; r (dropped by the scatters) past the last
+            rows = jnp.full(cap, r, _I32).at[jnp.where(kept, kc, cap)].set(
+                chunk, mode="drop", unique_indices=True)
+            yc = Y.at[rows].get(mode="clip").reshape(-1)
+            wc = jnp.pad(w, (0, pad), constant_values=1).reshape(r, c).at[rows].get(
+                mode="clip").reshape(-1)
+            # length 1 when nothing is kept: the build then does nothing, the fill writes
+            # nothing, and every element keeps its own value
+            sol, bid, f, m, W = _serial_build(yc, wc, None, length=jnp.maximum(length, 1))
+            sol, bid, *wsum = _serial_fill(sol, bid, wc, f, m, W, with_weights,
+                                           yc if accurate else None, length=length)
+            cbid = (bid - bid[0]).reshape(cap, c)
+            # pool ids: (clean elements before, each its own pool) + (kept pools before);
+            # a clean chunk starts one after the last kept pool before it
+            base = jnp.where(kc > 0, cbid[jnp.clip(kc - 1, 0, cap - 1), c - 1] + 1, 0)
+            col = jnp.arange(c, dtype=_I32)
+            ids = ((chunk - kc) * c + base)[:, None] + col[None, :]
+            kept_ids = ((rows - jnp.arange(cap, dtype=_I32)) * c)[:, None] + cbid
+
+            def put(full, part):
+                return full.at[rows].set(part.reshape(cap, c), mode="drop",
+                                         unique_indices=True, indices_are_sorted=True)
+
+            out = (put(Y, sol), put(ids, kept_ids))
+            if with_weights:
+                out += (put(jnp.pad(w, (0, pad)).reshape(r, c), wsum[0]),)
+            return tuple(a.reshape(-1)[:n] for a in out)
+        return run
+
+    def plain(_):
+        return _serial_single(y, w, None, with_weights, accurate, skip=False)
+
+    caps = [max(1, -(-int(f * r * 1e6) // 1000000)) for f in _SKIP_TIERS]
+    tier = sum((nk > cp).astype(_I32) for cp in caps)
+    return lax.switch(tier, [compacted(cp) for cp in caps] + [plain], None)
+
+
+def _serial_single(y, w, start, with_weights, accurate=False, skip=True):
+    if skip and start is None and y.shape[0] >= _SKIP_MIN:
+        return _serial_skip(y, w, with_weights, accurate)
+    sol, bid, *wsum = _serial_flat(y, w, start, with_weights=with_weights, accurate=accurate)
     return (sol, bid - bid[0], *wsum)
 
 
-def _serial_rows(y, w, start, with_weights):
+def _serial_rows(y, w, start, with_weights, accurate=False):
     """[B, n] problem as one serial pass over the concatenated rows."""
     B, n = y.shape
     flags = None if start is None else jnp.broadcast_to(start, (B, n)).reshape(B * n)
     sol, bid, *wsum = (a.reshape(B, n) for a in _serial_flat(
-        y.reshape(B * n), w.reshape(B * n), flags, row_len=n, with_weights=with_weights))
+        y.reshape(B * n), w.reshape(B * n), flags, row_len=n, with_weights=with_weights,
+        accurate=accurate))
     return (sol, bid - bid[:, :1], *wsum)
 
 
@@ -268,7 +386,33 @@ _LOCKSTEP_CHUNK = 16
 _PIB = "promise_in_bounds"
 
 
-def _lockstep_rows(y, w, start, with_weights):
+def _resum_rows(y, w, sol, bid):
+    """[B, n]: each pool's mean and weight re-summed with compensation, vectorised.
+
+    The lockstep kernel's accurate mode (the serial kernel does this in its fill): the
+    mean is corrected by the weighted mean of the residuals ``y - sol``, both sums over
+    each pool taken by Kahan-compensated two-level scans (``_sums.segmented_cumsum``).
+    """
+    from ._sums import segmented_cumsum
+
+    n = y.shape[1]
+    ones = jnp.ones(y.shape[:1] + (1,), bool)
+    first = jnp.concatenate([ones, bid[:, 1:] != bid[:, :-1]], axis=1)
+    last = jnp.concatenate([first[:, 1:], ones], axis=1)
+
+    def row(y, w, S, ids, first, last):
+        totals = jax.vmap(segmented_cumsum, in_axes=(0, None))(jnp.stack([w, w * (y - S)]),
+                                                                first)
+        totals = jnp.where(last, totals, jnp.zeros_like(totals))
+        sw, swr = (jax.ops.segment_sum(t, ids, num_segments=n, indices_are_sorted=True)
+                   for t in totals)
+        sw = jnp.where(sw > 0, sw, jnp.ones_like(sw))
+        return S + (swr / sw)[ids], sw[ids]
+
+    return jax.vmap(row)(y, w, sol, bid, first, last)
+
+
+def _lockstep_rows(y, w, start, with_weights, accurate=False):
     """[B, n] problem with all rows advanced together, one action per trip."""
     B, n = y.shape
     dt = y.dtype
@@ -349,6 +493,9 @@ def _lockstep_rows(y, w, start, with_weights):
     flags = jnp.zeros((B, n + 1), _I32).at[jnp.arange(B)[:, None], first].set(1, mode="drop")
     bid = jnp.cumsum(flags[:, :n], axis=1, dtype=_I32)
     sol = jnp.take_along_axis(means, bid, axis=1, mode="clip")
+    if accurate:
+        sol, wsum = _resum_rows(y, w, sol, bid)
+        return (sol, bid, wsum) if with_weights else (sol, bid)
     if not with_weights:
         return sol, bid
     return sol, bid, jnp.take_along_axis(weights, bid, axis=1, mode="clip")
@@ -361,11 +508,12 @@ def _lockstep_rows(y, w, start, with_weights):
 _METHODS = {"serial": _serial_rows, "lockstep": _lockstep_rows}
 
 
-def _batched_auto(y, w, start, with_weights):
+def _batched_auto(y, w, start, with_weights, accurate=False):
     # Chosen when lowering: the serial kernel on CPU, lockstep elsewhere.
+    kw = dict(with_weights=with_weights, accurate=accurate)
     return lax.platform_dependent(
-        y, w, start, cpu=functools.partial(_serial_rows, with_weights=with_weights),
-        default=functools.partial(_lockstep_rows, with_weights=with_weights))
+        y, w, start, cpu=functools.partial(_serial_rows, **kw),
+        default=functools.partial(_lockstep_rows, **kw))
 
 
 def _bcast(x, batched, shape):
@@ -373,7 +521,7 @@ def _bcast(x, batched, shape):
 
 
 @functools.cache
-def _batched_fn(method, barriers, with_weights):
+def _batched_fn(method, barriers, with_weights, accurate=False):
     """custom_vmap'd kernel on [B, n] arrays: ``fn(y, w)`` or ``fn(y, w, start)``.
 
     A vmap over it (nested vmap of ``pav``) folds the new batch axis into the
@@ -384,7 +532,7 @@ def _batched_fn(method, barriers, with_weights):
 
     def raw(*args):
         y, w = args[:2]
-        return impl(y, w, args[2] if barriers else None, with_weights)
+        return impl(y, w, args[2] if barriers else None, with_weights, accurate)
 
     fn = jax.custom_batching.custom_vmap(raw)
 
@@ -405,11 +553,12 @@ def _batched_fn(method, barriers, with_weights):
 
 
 @functools.cache
-def _core(barriers, with_weights):
+def _core(barriers, with_weights, accurate=False):
     """custom_vmap'd single-system kernel: ``fn(y, w)`` or ``fn(y, w, start)``."""
 
     def raw(*args):
-        return _serial_single(args[0], args[1], args[2] if barriers else None, with_weights)
+        return _serial_single(args[0], args[1], args[2] if barriers else None, with_weights,
+                              accurate)
 
     fn = jax.custom_batching.custom_vmap(raw)
 
@@ -422,7 +571,7 @@ def _core(barriers, with_weights):
             return out, (False,) * len(out)
         shape = (axis_size, args[0].shape[-1])
         args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
-        out = _batched_fn("auto", barriers, with_weights)(*args)
+        out = _batched_fn("auto", barriers, with_weights, accurate)(*args)
         return out, (True,) * len(out)
 
     return fn
@@ -459,7 +608,7 @@ def _prepare(y, w, start, ndim):
     return y.astype(cdt), w.astype(cdt), start, out_dt
 
 
-def pav(y, w, start=None, *, with_weights=False):
+def pav(y, w, start=None, *, with_weights=False, accurate=False):
     """Weighted L2 isotonic (non-decreasing) regression by pool-adjacent-violators.
 
     Solves ``min_x sum_i w_i (x_i - y_i)^2`` subject to ``x`` non-decreasing
@@ -473,6 +622,12 @@ def pav(y, w, start=None, *, with_weights=False):
         independently on each segment).  ``start[0]`` is ignored.
       with_weights: also return each element's pool weight (what a derivative
         rule divides by; the kernel has it, a segment sum would cost a scatter).
+      accurate: re-sum each pool's weight and mean with Kahan compensation (the
+        serial kernel does it while it writes the pools, the lockstep kernel with
+        vectorised scans); meant for float32, where one running sum over a pool
+        of k elements is off by up to k·eps of the data's magnitude.  The means
+        of two neighbouring pools may then come out of order by round-off (a
+        near-tie the build's rounding split): the caller merges those.
 
     Returns:
       ``(solution, block_id)``: ``solution`` ``[n]`` with ``y``'s dtype;
@@ -496,18 +651,18 @@ def pav(y, w, start=None, *, with_weights=False):
     if y.shape[0] == 0:
         out = (y.astype(out_dt), jnp.zeros(0, _I32), w)
     else:
-        out = _pav_jit(y, w, start, bool(with_weights))
+        out = _pav_jit(y, w, start, bool(with_weights), bool(accurate))
     out = (out[0].astype(out_dt),) + tuple(out[1:])
     return out if with_weights else out[:2]
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _pav_jit(y, w, start, with_weights):
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _pav_jit(y, w, start, with_weights, accurate):
     # One compiled program per shape also for eager calls (un-jitted, the
     # loops and the ops around them would be dispatched one by one).
     if start is None:
-        return _core(False, with_weights)(y, w)
-    return _core(True, with_weights)(y, w, start)
+        return _core(False, with_weights, accurate)(y, w)
+    return _core(True, with_weights, accurate)(y, w, start)
 
 
 def pav_batched(y, w, start=None, method="auto"):

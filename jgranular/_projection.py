@@ -28,7 +28,6 @@ import numpy as np
 from jax import lax
 
 from . import _pav
-from ._sums import segmented_cumsum
 
 __all__ = ["isotonic_regression", "project", "compressed_map"]
 
@@ -52,54 +51,64 @@ def block_mean(y, w, ids):
 
 
 def _pav_accurate(y, w, start, with_weights=False):
-    """``_pav.pav``; below float64, each pool's mean corrected by an accurate sum.
+    """``_pav.pav``; below float64, each pool's mean and weight re-summed accurately.
 
-    Returns ``(S, ids)``, and with ``with_weights`` each element's pool weight ``W`` too (the
-    kernel's, or the accurate sum below float64).
+    Returns ``(S, ids)``, and with ``with_weights`` each element's pool weight ``W`` too.
 
     The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
     once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
     size, and the bias recurs every step (measured 1e-3 at k = 1e5: a congested block of 1e5
     particles then sat 1e-4 off, ten times its half-spacing,
     the particles beside the force's switch point felt the wrong sign, and X was off by 0.5
-    at t = 3). Below float64 the mean is corrected by the weighted mean of the residuals
-    y − S (as small as the spread of the data in the pool, not as large as the data), summed
-    with Kahan-compensated two-level scans (``_sums.segmented_cumsum``: error a few eps).
-    Where the corrected means of two neighbouring pools come out of order (the kernel's
-    rounding split a near-tie), a second PAV pass over the pools merges them, so the result
-    stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
-    apart by less than its error) is not undone. Small n is corrected too: a pool of 20
-    equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4 uncorrected
-    (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
+    at t = 3). Below float64 the kernel runs in its accurate mode (``_pav.pav(...,
+    accurate=True)``): while it writes each pool it re-sums the pool's weight and the
+    weighted residuals y − S (as small as the spread of the data in the pool, not as large
+    as the data) with Kahan compensation (error a few eps), and corrects the mean by their
+    ratio; elements that the kernel skips as pools of their own are exact already. This
+    costs a nested loop over the pooled elements, about what the segmented scans it
+    replaces cost at n = 2000 and far less at n = 1e5 (``benchmarks/bench_simulation.py``,
+    float32 rows). Where the corrected means of two neighbouring pools come out of order
+    (the kernel's rounding split a near-tie), a second PAV pass over the pools merges them,
+    so the result stays exactly non-decreasing. A merge the kernel's rounding made wrongly
+    (true means apart by less than its error) is not undone. Small n is corrected too: a
+    pool of 20 equal float32 values re-summed every step for 1e5 steps drifted 2.8e-4
+    uncorrected (6.7e-6 corrected). float64 is returned exactly as the kernel computed it.
     """
     n = y.shape[-1]
     out_dtype = y.dtype
     if jnp.finfo(out_dtype).bits < 32:  # float16, bfloat16: the kernel and this in float32
         y, w = y.astype(jnp.float32), w.astype(jnp.float32)
-    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights)
-    if jnp.finfo(S.dtype).bits >= 64 or n == 0:
+    low = jnp.finfo(y.dtype).bits < 64 and n > 0
+    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights, accurate=low)
+    if not low:
         return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
-    first = jnp.concatenate([jnp.ones((1,), bool), ids[1:] != ids[:-1]])
-    last = jnp.concatenate([first[1:], jnp.ones((1,), bool)])
-
-    # per pool [n]: Σw and Σw·(y − S), each pool's total taken at its last element
-    totals = jax.vmap(segmented_cumsum, in_axes=(0, None))(jnp.stack([w, w * (y - S)]), first)
-    totals = jnp.where(last, totals, jnp.zeros_like(totals))
-    sw, swr = (_segment_sum(t, ids) for t in totals)
-    mean = S + (swr / jnp.where(sw > 0, sw, jnp.ones_like(sw)))[ids]  # [n]
     seg = (jnp.zeros(n, bool) if start is None else start).at[0].set(True)
-    inverted = jnp.any(first[1:] & ~seg[1:] & (mean[1:] < mean[:-1]))
+    # S is constant inside a pool: a decrease not at a barrier is two pools out of order
+    inverted = jnp.any(~seg[1:] & (S[1:] < S[:-1]))
 
     def remerge(_):
+        sw = W[0] if with_weights else _segment_sum(w, ids)[ids]
         live = jnp.arange(n) <= ids[-1]
-        per_pool = jnp.zeros((n,), S.dtype).at[ids].set(mean)
-        pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
-        m2, ids2, W2 = _pav.pav(per_pool, jnp.where(live, sw, jnp.zeros_like(sw)), pool_start,
-                                with_weights=True)
-        return m2[ids], ids2[ids], W2[ids]
+        per_pool = jnp.zeros((n,), S.dtype).at[ids].set(S)
+        pool_w = jnp.zeros((n,), S.dtype).at[ids].set(sw)
+        if start is None:
+            # no barriers: the slots past the last pool get values strictly above it (unit
+            # weights), so that they stay pools of their own and this pass, too, takes the
+            # kernel's sorted-chunk skip (a few pools out of order cost a few chunks)
+            tail = S[-1] + (1 + jnp.abs(S[-1])) * jnp.arange(1, n + 1, dtype=S.dtype)
+            m2, ids2, W2 = _pav.pav(jnp.where(live, per_pool, tail),
+                                    jnp.where(live, pool_w, jnp.ones_like(pool_w)),
+                                    with_weights=True)
+        else:
+            pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
+            m2, ids2, W2 = _pav.pav(per_pool, jnp.where(live, pool_w, jnp.zeros_like(pool_w)),
+                                    pool_start, with_weights=True)
+        out = (m2[ids], ids2[ids])
+        return out + (W2[ids],) if with_weights else out
 
-    S, ids, W = lax.cond(inverted, remerge, lambda _: (mean, ids, sw[ids]), None)
-    return (S.astype(out_dtype), ids, W.astype(out_dtype))[:3 if with_weights else 2]
+    keep = (S, ids, *W)
+    S, ids, *W = lax.cond(inverted, remerge, lambda _: keep, None)
+    return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
 
 
 @jax.custom_jvp

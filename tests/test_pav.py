@@ -466,3 +466,167 @@ def test_pool_weights_cost_nothing_when_not_asked():
     if not plain:
         pytest.skip("this XLA:CPU does not hoist small while loops")
     assert sum(weights) == sum(plain) + 1, (plain, weights)
+
+
+# ---------------------------------------------------------------------------
+# the sorted-chunk skip (n >= _SKIP_MIN, no barriers): the stepper's data
+# ---------------------------------------------------------------------------
+
+
+def _step_like(n, blocks, rng, dtype=np.float64):
+    """A step's data: a sorted state (congested blocks = runs of equal values) plus a small
+    displacement; inside each block the displacement compresses it (a pool) or not."""
+    s = np.linspace(-1, 1, n) + 0.4 / n * rng.uniform(size=n)  # sorted, spacing >= 1.6 / n
+    for a, b in blocks:
+        s[a:b] = s[a]
+    z = s + 0.1 / n * rng.normal(size=n)
+    for a, b in blocks:
+        z[a:b] = s[a] + 1e-3 * np.linspace(1, -1, b - a)  # compressed: one pool
+    return z.astype(dtype), rng.uniform(0.5, 2.0, n).astype(dtype)
+
+
+def _clean_chunks(y):
+    """The chunks that the skip path leaves out of the kernel (its criterion, in numpy)."""
+    from jgranular._pav import _CHUNK
+    r = -(-y.size // _CHUNK)
+    Y = np.pad(np.asarray(y, np.float64), (0, r * _CHUNK - y.size), mode="edge").reshape(r, -1)
+    inc = np.all(Y[:, 1:] > Y[:, :-1], axis=1)
+    left = np.r_[-np.inf, np.maximum.accumulate(Y.max(1))[:-1]]
+    right = np.r_[np.minimum.accumulate(Y.min(1)[::-1])[::-1][1:], np.inf]
+    return inc & (left < Y[:, 0]) & (Y[:, -1] < right)
+
+
+def _kept(y):
+    return 1 - np.mean(_clean_chunks(y))
+
+
+SKIP_CASES = {  # name: (n, congested blocks, kept-chunk fraction range: which branch runs)
+    # n = 5001 is not a multiple of the chunk
+    "sorted": (8192, [], (0, 0)),
+    "one_block": (8192, [(1000, 1400)], (0.01, 1 / 8)),
+    "blocks_40pc": (5001, [(100, 1100), (2000, 3000)], (1 / 8, 1 / 2)),
+    "blocks_80pc": (8192, [(0, 3000), (3100, 6700)], (1 / 2, 1)),  # the plain kernel
+    "block_at_the_end": (5001, [(4700, 5001)], (0.01, 1 / 8)),  # the padded chunk kept
+    "block_at_the_start": (4096, [(0, 50)], (0.001, 1 / 8)),
+}
+
+
+@pytest.mark.parametrize("case", list(SKIP_CASES))
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_skip_path_matches_scipy_on_step_like_data(case, dtype):
+    n, blocks, (lo, hi) = SKIP_CASES[case]
+    y, w = _step_like(n, blocks, np.random.default_rng(len(case)), dtype)
+    assert lo <= _kept(y) <= hi
+    rtol = 1e-12 if dtype == np.float64 else 1e-6
+    sol, bid = check(y, w, rtol=rtol, exact_blocks=dtype == np.float64)
+    # below 1/2 kept the kernel runs on the kept chunks only: the others are exactly their
+    # own values (the kernel's singleton is w·y / w, which may round)
+    from jgranular._pav import _CHUNK
+    if hi <= 1 / 2:
+        clean = np.repeat(_clean_chunks(y), _CHUNK)[:n]
+        assert np.array_equal(np.asarray(sol)[clean], y[clean])
+
+
+@pytest.mark.parametrize("n", [4096, 5001, 40_000])
+def test_skip_path_adversarial(n):
+    rng = np.random.default_rng(n)
+    w = rng.uniform(0.1, 3.0, n)
+    # sorted with ties; quarters and power-of-two weights: every sum is exact (as in
+    # test_ties_pool_maximally: with other weights a pooled tie's mean rounds off the tie)
+    check(np.round(4 * np.sort(rng.normal(size=n))) / 4, 2.0 ** rng.integers(0, 3, n))
+    cases = [np.arange(n, 0, -1.0),  # all decreasing: one pool
+             np.full(n, 0.25),  # all equal: one pool (ties pool)
+             np.r_[np.arange(n - 1.0), -1.0],  # sorted but the last element: one pool
+             np.r_[n + 1.0, np.arange(n - 1.0)],  # sorted but the first element
+             rng.normal(size=n),  # random: nothing to skip
+             np.sort(rng.normal(size=n)) + 1e-3 * rng.normal(size=n)]  # nearly sorted
+    for y in cases:
+        check(y, w)
+
+
+def test_skip_path_pool_weights_and_plain_kernel_agree():
+    from jgranular._pav import _serial_single
+    y, w = _step_like(5001, [(100, 700), (3000, 3300)], np.random.default_rng(3))
+    yj, wj = jnp.asarray(y), jnp.asarray(w)
+    sol, bid, wsum = pav(yj, wj, with_weights=True)
+    psol, pbid, pw = jax.jit(lambda a, b: _serial_single(a, b, None, True, skip=False))(yj, wj)
+    np.testing.assert_array_equal(bid, pbid)
+    np.testing.assert_allclose(sol, psol, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(wsum, pw, rtol=1e-13)
+    ref = np.bincount(np.asarray(bid), w)[np.asarray(bid)]
+    np.testing.assert_allclose(wsum, ref, rtol=1e-13)
+
+
+def test_skip_path_under_scan_and_vmap():
+    # inside lax.scan (the stepper's use): a drifting state, projected every step
+    n = 4500
+    y0, w = _step_like(n, [(500, 900)], np.random.default_rng(5))
+    v = np.random.default_rng(6).normal(size=n) * 1e-3
+
+    def body(s, _):
+        sol, bid = pav(s + v, jnp.asarray(w))
+        return sol, (sol, bid)
+
+    _, (sols, bids) = jax.jit(lambda s: lax.scan(body, s, None, length=4))(jnp.asarray(y0))
+    s = y0
+    for k in range(4):
+        x_ref, bid_ref = ref_pav(s + v, w)
+        np.testing.assert_allclose(sols[k], x_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(bids[k], bid_ref)
+        s = np.asarray(sols[k])
+    # vmap at this size runs the batched kernel: the same pools
+    Y = np.stack([y0, y0[::-1].copy()])
+    sol, bid = jax.vmap(pav, in_axes=(0, None))(jnp.asarray(Y), jnp.asarray(w))
+    for r in range(2):
+        np.testing.assert_array_equal(bid[r], ref_pav(Y[r], w)[1])
+
+
+def test_accurate_mode_serial_and_lockstep():
+    # one pool of 1e5 float32 elements (a plain running sum is off by ~1e-3 relative here),
+    # and rows of random data: the accurate serial fill and the lockstep re-sum agree with
+    # the float64 reference to a few ulp
+    from jgranular._pav import _lockstep_rows, _serial_rows
+    n = 100_000
+    y = np.linspace(0.1124, 0.1024, n).astype(np.float32)
+    w = np.full(n, 2.0 / n, np.float32)
+    ref = np.average(y.astype(np.float64), weights=w.astype(np.float64))
+    for accurate, tol in ((True, 8), (False, None)):
+        S = np.asarray(pav(jnp.asarray(y), jnp.asarray(w), accurate=accurate)[0])
+        err = np.max(np.abs(S - ref)) / np.spacing(np.float32(ref))
+        assert err <= tol if tol else err > 100, err  # the plain sum is visibly off
+    rng = np.random.default_rng(2)
+    Y = (np.cumsum(rng.normal(size=(3, 700)), axis=1) * 0.05 + rng.normal(size=(3, 700)))
+    W = rng.uniform(0.5, 2.0, (3, 700))
+    Y32, W32 = jnp.asarray(Y, jnp.float32), jnp.asarray(W, jnp.float32)
+    outs = [jax.jit(lambda a, b, f=f: f(a, b, None, True, accurate=True))(Y32, W32)
+            for f in (_serial_rows, _lockstep_rows)]
+    for r in range(3):
+        x_ref, bid_ref = ref_pav(np.asarray(Y32[r]), np.asarray(W32[r]))
+        for sol, bid, wsum in outs:
+            np.testing.assert_array_equal(bid[r], bid_ref)
+            np.testing.assert_allclose(sol[r], x_ref, rtol=0, atol=4e-7 * np.abs(x_ref).max())
+            np.testing.assert_allclose(wsum[r], np.bincount(bid_ref, W32[r])[bid_ref],
+                                       rtol=1e-6)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU codegen property")
+def test_skip_path_kernels_stay_one_loop_nest_each():
+    # the compacted kernel has a dynamic length; its loops must still compile to single
+    # kernels (xla_cpu_small_call), in every branch, in float64 and float32
+    from jgranular._pav import _SKIP_MIN
+    n = _SKIP_MIN + 7
+    for dt in (jnp.float64, jnp.float32):
+        for acc in (False, True):
+            txt = _hlo(lambda a, b, acc=acc: pav(a, b, accurate=acc), jnp.zeros(n, dt),
+                       jnp.ones(n, dt))
+            if "xla_cpu_small_call" not in txt:
+                pytest.skip("this XLA:CPU does not hoist small while loops")
+            # three branches (two capacities, the plain kernel), a build and a fill each
+            assert len(re.findall(r"xla_cpu_small_call", txt)) >= 6, (dt, acc)
+            # every while op sits in a computation that a small call runs as one kernel
+            comp = None
+            for line in txt.splitlines():
+                if line and not line.startswith(" ") and "{" in line:
+                    comp = line.split(" ")[0]
+                if " while(" in line:
+                    assert re.fullmatch(r"%while\.\d+_computation", comp), (dt, acc, comp)
