@@ -57,6 +57,16 @@ blocks still to the right of it are only ever written at indices ``> e``, so a
 block's record stays valid while it is on the stack, and the reverse fill only
 overwrites records it has already consumed.
 
+Sorted-chunk skip (single system, no barriers, n >= 4096)
+---------------------------------------------------------
+A simulation step projects the previous, sorted state plus a small displacement: most
+elements are pools of their own.  ``_serial_skip`` finds, vectorised, the 32-element chunks
+that certainly are (strictly increasing, above everything before, below everything after),
+runs the serial kernel only on the other chunks (gathered into a buffer of one of two static
+capacities, with a dynamic loop length) and scatters the pools back; with more than half of
+the chunks kept it runs the plain kernel.  Same pools; skipped elements come back exactly.
+``accurate=True`` (used below float64) re-sums each pool in the fill with Kahan compensation.
+
 Batched kernels
 ---------------
 ``"serial"`` (default on CPU)
