@@ -293,7 +293,8 @@ def main(argv=None):
         print(describe(info) + ", float64")
         rows = step_data_rows(args.quick)
         info["load_avg_1min_at_end"] = os.getloadavg()[0]
-        print(f"wrote {write_results('projection_step', args.quick, {'machine': info, 'rows': rows})}")
+        path = write_results("projection_step", args.quick, {"machine": info, "rows": rows})
+        print(f"wrote {path}")
         return
     if os.environ.get(_SYNC_CHILD):
         print(json.dumps(per_call_fwd_vjp([int(n) for n in args.sizes.split(",")])))
