@@ -1,4 +1,7 @@
-"""Inverse problems: fit a :class:`SwitchingForce` (and optionally initial data) to observations.
+"""Inverse problems for the paper's case: fit a :class:`SwitchingForce` (and optionally initial
+data) to observed positions. A thin layer over the general :func:`jgranular.fit_model`
+(``jgranular._fit``: solvers, loop, standard errors), which holds what is specific to the
+switching force: the parameter names, the refusals below, and the FitResult layout.
 
 Model. The observations are ``X_obs[j, i] = X_{p_i}(t_j; φ) + ε_ji`` (and optionally the
 velocities ``U_obs``, weighted by ``u_weight``) with ε i.i.d. of variance σ². ``fit`` minimises
@@ -21,15 +24,8 @@ What is not fitted, and why:
   at fixed grid times, so ∂X/∂t* is identically 0. Only ``"exact"`` (the step split at t*)
   gives the true derivative.
 
-Solvers (one code path: each proposes a step, one ``lax.while_loop`` drives them all):
-
-- ``"gauss-newton"``: ``jaxopt.GaussNewton`` (matrix-free: CG on JᵀJ from ``jvp``/``vjp``).
-- ``"levenberg-marquardt"``: ``jaxopt.LevenbergMarquardt`` with the Jacobian materialised by
-  ``jax.jacfwd`` (forward mode: one pass per parameter, cheap for a few parameters).
-- ``"lbfgs"``, ``"adam"``: ``optax.lbfgs()`` and ``optax.adam`` on the loss, reverse mode.
-
-The loop stops when the proposed step is at most ``xtol`` in every θ coordinate (relative
-changes, for the log-parametrised ones), or after ``maxiter`` steps.
+Solvers and stopping: those of :func:`jgranular.fit_model` (Gauss–Newton and
+Levenberg–Marquardt from jaxopt, L-BFGS and Adam from optax; stop on a step ≤ ``xtol``).
 
 Standard errors: ``σ̂² (JᵀJ)⁻¹`` with ``σ̂² = RSS / (n_obs − n_params)``, J the Jacobian of the
 raw residuals at the estimate (``jax.jacfwd``) with respect to θ, mapped to φ by the delta
@@ -40,26 +36,32 @@ noise and a model that is smooth near the estimate (no contact event changing wi
 from __future__ import annotations
 
 import math
-from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
+from . import _fit
+from ._fit import (
+    METHODS,
+    _check_choice,
+    _check_positive,
+    _check_times,
+    _import_jaxopt,
+    _method_key,
+)
 from ._forces import QUADRATURES, SwitchingForce
+from ._observations import Positions, Velocities
 from ._scene import Scene
-from ._simulate import MEMORIES, simulate
+from ._simulate import MEMORIES
 
 __all__ = ["FitResult", "fit", "loss_landscape", "METHODS"]
 
-METHODS = ("gauss-newton", "levenberg-marquardt", "lbfgs", "adam")
 _FORCE_PARAMS = ("alpha", "t_star")
 _SCENE_PARAMS = {"gap": ("gap",), "U0": ("U0_left", "U0_right")}
 _LOG_PARAMS = frozenset({"alpha", "t_star", "gap"})
-_DEFAULT_MAXITER = {"gauss-newton": 50, "levenberg-marquardt": 50, "lbfgs": 100, "adam": 500}
-_ADAM_LEARNING_RATE = 0.02
+_import_jaxopt = _import_jaxopt  # re-exported: the tests import it from here
 
 
 class FitResult(NamedTuple):
@@ -94,236 +96,43 @@ class FitResult(NamedTuple):
     scene_stderr: dict
 
 
-class _Spec(NamedTuple):
-    """Static (hashable) description of the problem: what is fitted and the time grid."""
+@jax.tree_util.register_pytree_node_class
+class _SwitchingModel:
+    """``params -> (scene, force)`` for ``fit``: params is a tuple in the order of ``names``;
+    what is not fitted comes from the initial scene and force. A pytree (the names static),
+    so that new data or initial values reuse the compiled fit."""
 
-    names: tuple
-    t_obs: tuple
-    particles: tuple | None
-    dt: float
-    memory: str
-    quadrature: str
-    with_U: bool
+    def __init__(self, names, scene, force, left, gap0):
+        self.names, self.scene, self.force, self.left, self.gap0 = (names, scene, force, left,
+                                                                    gap0)
 
+    def __call__(self, params):
+        params = dict(zip(self.names, params, strict=True))
+        f = self.force
+        force = SwitchingForce(params.get("alpha", f.alpha), params.get("t_star", f.t_star),
+                               f.x_switch)
+        scene = self.scene
+        X0, U0 = scene.X0, scene.U0
+        if "gap" in params:
+            X0 = X0 + jnp.where(self.left, -0.5, 0.5) * (params["gap"] - self.gap0)
+        if "U0_left" in params:
+            U0 = jnp.where(self.left, params["U0_left"], params["U0_right"])
+        return Scene(scene.m, X0, U0, scene.rho_max), force
 
-class _Data(NamedTuple):
-    """Traced inputs of the residual: initial guesses of what is held fixed, and the data."""
+    def tree_flatten(self):
+        return (self.scene, self.force, self.left, self.gap0), self.names
 
-    scene: Scene
-    force: SwitchingForce
-    left: jax.Array  # [n] bool, X0 < x_switch
-    gap0: jax.Array  # the scene's gap between the two sides
-    X_obs: jax.Array  # [T_obs, k]
-    U_obs: jax.Array | None
-    u_weight: jax.Array
-
-
-# --------------------------------------------------------------------------- model
-
-
-def _natural(theta, names):
-    """θ [p] → {name: φ}: exp for the positive parameters."""
-    return {n: jnp.exp(theta[i]) if n in _LOG_PARAMS else theta[i] for i, n in enumerate(names)}
-
-
-def _unconstrained(values, names):
-    """{name: φ} → θ [p] (numpy)."""
-    return np.array([math.log(values[n]) if n in _LOG_PARAMS else values[n] for n in names])
+    @classmethod
+    def tree_unflatten(cls, names, leaves):
+        return cls(names, *leaves)
 
 
-def _model(params, data):
-    """The force and scene for natural parameters ``params`` (others from ``data``)."""
-    f = data.force
-    force = SwitchingForce(params.get("alpha", f.alpha), params.get("t_star", f.t_star),
-                           f.x_switch)
-    scene = data.scene
-    X0, U0 = scene.X0, scene.U0
-    if "gap" in params:
-        X0 = X0 + jnp.where(data.left, -0.5, 0.5) * (params["gap"] - data.gap0)
-    if "U0_left" in params:
-        U0 = jnp.where(data.left, params["U0_left"], params["U0_right"])
-    return force, Scene(scene.m, X0, U0, scene.rho_max)
-
-
-def _residuals(theta, spec, data):
-    """Residuals [n_obs] divided by sqrt(n_obs), so that their squared sum is the loss."""
-    force, scene = _model(_natural(theta, spec.names), data)
-    traj = simulate(scene, force, spec.t_obs[-1], spec.dt, save_at=spec.t_obs,
-                    memory=spec.memory, quadrature=spec.quadrature,
-                    outputs=("X", "U") if spec.with_U else ("X",))
-    rows = slice(1, None) if spec.t_obs[0] > 0 else slice(None)  # simulate adds t = 0
-    cols = slice(None) if spec.particles is None else np.asarray(spec.particles)
-    r = [(traj.X[rows][:, cols] - data.X_obs).ravel()]
-    if spec.with_U:
-        r.append(data.u_weight * (traj.U[rows][:, cols] - data.U_obs).ravel())
-    r = jnp.concatenate(r)
-    return r / np.sqrt(r.size)
-
-
-# --------------------------------------------------------------------------- solvers
-
-
-# jaxopt and optax are imported where used: together they add ~1 s to `import jgranular`.
-
-
-def _import_jaxopt():
-    """jaxopt, without its import-time DeprecationWarning ("no longer maintained"): the
-    Gauss–Newton and Levenberg–Marquardt steps still come from it (a maintained successor
-    is optimistix)."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "JAXopt is no longer maintained", DeprecationWarning)
-        import jaxopt
-    return jaxopt
-
-
-def _named_method(name):
-    import optax
-
-    if name == "lbfgs":
-        return optax.lbfgs()
-    if name == "adam":
-        return optax.adam(_ADAM_LEARNING_RATE)
-    jaxopt = _import_jaxopt()
-    if name == "gauss-newton":
-        return jaxopt.GaussNewton
-    return partial(jaxopt.LevenbergMarquardt, materialize_jac=True, solver="cholesky")
-
-
-def _solver(method, residual_fun, loss_fun):
-    """``(init, step)`` for a method; ``step(θ, state) -> (θ, state, size of the step)``."""
-    import optax
-
-    if isinstance(method, str):
-        method = _named_method(method)
-    if isinstance(method, optax.GradientTransformation):
-        return _optax_solver(optax.with_extra_args_support(method), loss_fun)
-    return _jaxopt_solver(method(residual_fun=residual_fun))
-
-
-def _jaxopt_solver(solver):
-    def step(theta, state):
-        theta, state = solver.update(theta, state)
-        # the proposed step: LM keeps θ on a rejected step, so |Δθ| would stop it falsely
-        return theta, state, jnp.max(jnp.abs(state.delta))
-
-    return solver.init_state, step
-
-
-def _optax_solver(opt, loss_fun):
-    import optax
-
-    def step(theta, state):
-        if optax.tree_utils.tree_get(state, "value") is not None:  # L-BFGS caches them
-            value, grad = optax.value_and_grad_from_state(loss_fun)(theta, state=state)
-        else:
-            value, grad = jax.value_and_grad(loss_fun)(theta)
-        updates, state = opt.update(grad, state, theta, value=value, grad=grad,
-                                    value_fn=loss_fun)
-        return theta + updates, state, jnp.max(jnp.abs(updates))
-
-    return opt.init, step
-
-
-def _iterate(theta0, init, step, loss_fun, maxiter, xtol):
-    """Run one start. Returns (θ, steps taken, converged, history [maxiter + 1, p + 1])."""
-    p = theta0.shape[0]
-    hist = jnp.full((maxiter + 1, p + 1), jnp.nan, theta0.dtype)
-    hist = hist.at[0].set(jnp.append(theta0, loss_fun(theta0)))
-    state = _as_step_output(step, theta0, init(theta0))
-
-    def cond(c):
-        theta, _, k, err, _ = c
-        return (k < maxiter) & (err > xtol) & jnp.all(jnp.isfinite(theta))
-
-    def body(c):
-        theta, state, k, _, hist = c
-        theta, state, err = step(theta, state)
-        return theta, state, k + 1, err, hist.at[k + 1].set(jnp.append(theta, loss_fun(theta)))
-
-    carry = (theta0, state, 0, jnp.asarray(jnp.inf, theta0.dtype), hist)
-    theta, _, k, err, hist = lax.while_loop(cond, body, carry)
-    converged = (err <= xtol) & jnp.all(jnp.isfinite(theta)) & jnp.isfinite(hist[k, -1])
-    return theta, k, converged, hist
-
-
-def _as_step_output(step, theta, state):
-    """``state`` cast to the dtypes ``step`` returns (jaxopt's initial states hold Python
-    ints where the updates return floats), so that it can be a loop carry."""
-    out = jax.eval_shape(step, theta, state)[1]
-    return jax.tree.map(lambda a, s: jnp.asarray(a, s.dtype), state, out)
-
-
-def _value_and_jacfwd(fun, theta):
-    """(fun(θ), ∂fun/∂θ) in one forward-mode pass."""
-    jac, value = jax.jacfwd(lambda th: (lambda r: (r, r))(fun(th)), has_aux=True)(theta)
-    return value, jac
-
-
-@partial(jax.jit, static_argnames=("spec", "method", "maxiter", "xtol", "start_batch"))
-def _fit_starts(theta0s, data, *, spec, method, maxiter, xtol, start_batch):
-    """All starts [B, p] through the solver; the best one's residuals and Jacobian."""
-    fun = partial(_residuals, spec=spec, data=data)
-
-    def loss_fun(theta):
-        return 0.5 * jnp.sum(jnp.square(fun(theta)))
-
-    init, step = _solver(method, fun, loss_fun)
-    thetas, ks, conv, hists = lax.map(
-        lambda th: _iterate(th, init, step, loss_fun, maxiter, xtol), theta0s,
-        batch_size=None if start_batch == 1 else start_batch)  # None: a plain scan, no vmap
-    final = hists[jnp.arange(ks.shape[0]), ks, -1]
-    best = jnp.argmin(jnp.where(jnp.isfinite(final), final, jnp.inf))
-    r, J = _value_and_jacfwd(fun, thetas[best])
-    return thetas[best], ks[best], conv[best], hists[best], r, J
-
-
-@partial(jax.jit, static_argnames=("spec",))
-def _losses(thetas, data, *, spec):
-    """Loss at each θ [B, p] → [B], 16 simulations at a time (see ``loss_landscape``)."""
-    return lax.map(lambda th: jnp.sum(jnp.square(_residuals(th, spec, data))), thetas,
-                   batch_size=min(16, thetas.shape[0]))
-
-
-# --------------------------------------------------------------------------- statistics
-
-
-def _standard_errors(r, J, dphi):
-    """Delta-method standard errors [p] (numpy) of φ, from the residuals r [n] and Jacobian
-    J [n, p] (both divided by sqrt(n)) in θ, and dφ/dθ [p] at the estimate."""
-    r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
-    n, p = J.shape
-    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J)) and np.all(np.isfinite(dphi))):
-        return np.full(p, np.nan)
-    # the 1/sqrt(n) scale cancels in σ̂²(JᵀJ)⁻¹ except for n itself
-    s2 = n * np.sum(r**2) / (n - p)
-    try:
-        cov = s2 * np.linalg.inv(n * (J.T @ J))
-    except np.linalg.LinAlgError:
-        return np.full(p, np.nan)
-    var = np.diag(cov)
-    return np.abs(dphi) * np.sqrt(np.where(var >= 0, var, np.nan))
+# jit-traced, so the constructors skip their eager checks: a diverged fit (α = inf) comes
+# back with converged=False instead of raising in SwitchingForce
+_call_unchecked = jax.jit(lambda model, params: model(params))
 
 
 # --------------------------------------------------------------------------- validation
-
-
-def _check_choice(value, name, choices):
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-    return value
-
-
-def _check_positive(value, name, *, integer=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        kind = "an integer" if integer else "a real number"
-        raise TypeError(f"{name} must be {kind}, got {value!r}")
-    if integer and int(value) != value:
-        raise TypeError(f"{name} must be an integer, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return int(value) if integer else float(value)
 
 
 def _check_scene_force(scene, force):
@@ -337,16 +146,6 @@ def _check_scene_force(scene, force):
         if isinstance(v, jax.core.Tracer) or np.ndim(v) != 0:
             raise ValueError(f"init_force.{leaf} must be a concrete scalar (use n_starts for "
                              f"several starts), got {v!r}")
-
-
-def _check_times(t_obs):
-    t = np.asarray(t_obs, np.float64) if not isinstance(t_obs, jax.core.Tracer) else None
-    if t is None or t.ndim != 1 or t.size == 0:
-        raise ValueError(f"t_obs must be a concrete non-empty 1-D array of times, got {t_obs!r}")
-    if not np.all(np.isfinite(t)) or t[0] < 0 or t[-1] <= 0 or np.any(np.diff(t) <= 0):
-        raise ValueError(f"t_obs must be finite, >= 0, strictly increasing, with a last time "
-                         f"> 0, got {t}")
-    return tuple(float(v) for v in t)
 
 
 def _check_particles(particles, n):
@@ -427,27 +226,6 @@ def _sides(scene, x_switch):
     return left, gap, u
 
 
-def _method_key(method):
-    """The static solver description; validated."""
-    import optax
-
-    if isinstance(method, str):
-        return _check_choice(method, "method", METHODS)
-    if isinstance(method, optax.GradientTransformation) or callable(method):
-        return method
-    raise TypeError(f"method must be one of {METHODS}, an optax GradientTransformation, or a "
-                    f"jaxopt least-squares solver class/factory, got {type(method).__name__}")
-
-
-def _start_points(theta0, names, n_starts, start_spread, seed):
-    """[n_starts, p]: θ0 first, then log-uniform factors in [1/spread, spread] on the
-    positive parameters (the others keep their initial value)."""
-    rng = np.random.default_rng(seed)
-    log_mask = np.array([n in _LOG_PARAMS for n in names])
-    jitter = rng.uniform(-1.0, 1.0, (n_starts - 1, len(names))) * math.log(start_spread)
-    return np.concatenate([theta0[None], theta0 + jitter * log_mask])
-
-
 # --------------------------------------------------------------------------- public
 
 
@@ -517,16 +295,9 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
     dt = _check_positive(dt, "dt")
     u_weight = _check_positive(u_weight, "u_weight")
     n_starts = _check_positive(n_starts, "n_starts", integer=True)
-    start_spread = _check_positive(start_spread, "start_spread")
-    if start_spread < 1:
-        raise ValueError(f"start_spread must be >= 1, got {start_spread}")
-    start_batch = n_starts if start_batch is None else min(
-        _check_positive(start_batch, "start_batch", integer=True), n_starts)
-    xtol = _check_positive(xtol, "xtol")
     method = _method_key(method)
-    if maxiter is None:
-        maxiter = _DEFAULT_MAXITER.get(method, 500) if isinstance(method, str) else 500
-    maxiter = _check_positive(maxiter, "maxiter", integer=True)
+    if maxiter is not None:
+        _check_positive(maxiter, "maxiter", integer=True)
 
     t_obs, particles, X_obs, U_obs = _check_data(scene, t_obs, particles, X_obs, U_obs)
     n_obs = X_obs.size * (2 if U_obs is not None else 1)
@@ -547,43 +318,33 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
             raise ValueError(f"the initial {n} must be positive and finite to be fitted, "
                              f"got {init[n]}")
 
-    spec = _Spec(names, t_obs, particles, dt, memory, quadrature, U_obs is not None)
-    data = _Data(scene, init_force, jnp.asarray(left), jnp.asarray(gap0, scene.dtype), X_obs,
-                 U_obs, jnp.asarray(u_weight, scene.dtype))
-    theta0s = _start_points(_unconstrained(init, names), names, n_starts, start_spread, seed)
-    theta, k, converged, hist, r, J = _fit_starts(
-        jnp.asarray(theta0s, scene.dtype), data, spec=spec, method=method, maxiter=maxiter,
-        xtol=xtol, start_batch=start_batch)
-    return _result(spec, data, theta, int(k), bool(converged), hist, r, J)
+    model = _SwitchingModel(names, scene, init_force, jnp.asarray(left),
+                            jnp.asarray(gap0, scene.dtype))
+    observations = [Positions(X_obs, particles)]
+    if U_obs is not None:
+        observations.append(Velocities(U_obs, particles, sigma=1.0 / u_weight))
+    res = _fit.fit_model(
+        model, tuple(init[n] for n in names), t_obs, observations, dt=dt, memory=memory,
+        quadrature=quadrature, method=method, positive=tuple(n in _LOG_PARAMS for n in names),
+        n_starts=n_starts, maxiter=maxiter, xtol=xtol, start_spread=start_spread, seed=seed,
+        start_batch=start_batch)
+    return _result(model, names, res)
 
 
-# jit-traced, so the constructors skip their eager checks: a diverged fit (α = inf) comes
-# back with converged=False instead of raising in SwitchingForce
-_model_unchecked = jax.jit(lambda theta, data, names: _model(_natural(theta, names), data),
-                           static_argnums=2)
-
-
-def _result(spec, data, theta, k, converged, hist, r, J):
-    names, dtype = spec.names, data.scene.dtype
-    natural = _natural(theta, names)
-    dphi = np.array([float(natural[n]) if n in _LOG_PARAMS else 1.0 for n in names])
-    se = dict(zip(names, _standard_errors(r, J, dphi), strict=True))
-    # a flat direction (e.g. t* while the release 2t* lies after the last observation) stops
-    # every solver: a stationary point, but not an estimate
-    J = np.asarray(J)
-    converged = converged and bool(np.all(np.isfinite(J))) and bool(
-        np.linalg.cond(J) <= 1 / np.sqrt(np.finfo(dtype).eps))
-    force, scene = _model_unchecked(theta, data, names)
-    hist = hist[: k + 1]
-    history = {n: np.asarray(v) for n, v in _natural(hist[:, :-1].T, names).items()}
+def _result(model, names, res):
+    dtype = model.scene.dtype
+    scene, force = _call_unchecked(model, res.params)
+    natural = dict(zip(names, res.params, strict=True))
+    se = dict(zip(names, res.stderr, strict=True))
     stderr = jax.tree_util.tree_unflatten(
         jax.tree_util.tree_structure(force),
         [jnp.asarray(se.get(leaf, 0.0), dtype) for leaf in ("alpha", "t_star", "x_switch")])
+    history = {"loss": res.history["loss"],
+               **{n: np.asarray(v) for n, v in zip(names, res.history["params"], strict=True)}}
     scene_names = [n for n in names if n not in _FORCE_PARAMS]
     return FitResult(
-        force=force, stderr=stderr, loss=jnp.sum(jnp.square(r)), n_iter=k,
-        converged=converged, history={"loss": np.asarray(2 * hist[:, -1]), **history},
-        scene=scene, scene_params={n: natural[n] for n in scene_names},
+        force=force, stderr=stderr, loss=res.loss, n_iter=res.n_iter, converged=res.converged,
+        history=history, scene=scene, scene_params={n: natural[n] for n in scene_names},
         scene_stderr={n: jnp.asarray(se[n], dtype) for n in scene_names})
 
 
@@ -625,9 +386,12 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
             raise ValueError(f"{name} must be a 1-D array of positive finite values, got {values}")
         grids.append(v)
     A, S = np.meshgrid(*grids, indexing="ij")
-    spec = _Spec(_FORCE_PARAMS, t_obs, particles, dt, memory, quadrature, U_obs is not None)
-    data = _Data(scene, force, jnp.zeros(scene.n, bool), jnp.asarray(0.0, scene.dtype), X_obs,
-                 U_obs, jnp.asarray(u_weight, scene.dtype))
-    thetas = jnp.asarray(np.log(np.stack([A.ravel(), S.ravel()], axis=1)), scene.dtype)
-    return np.asarray(_losses(thetas, data, spec=spec)).reshape(A.shape)
+    model = _SwitchingModel(_FORCE_PARAMS, scene, force, jnp.zeros(scene.n, bool),
+                            jnp.asarray(0.0, scene.dtype))
+    observations = [Positions(X_obs, particles)]
+    if U_obs is not None:
+        observations.append(Velocities(U_obs, particles, sigma=1.0 / u_weight))
+    losses = _fit._grid_losses(model, (A.ravel(), S.ravel()), t_obs, observations, dt=dt,
+                               memory=memory, quadrature=quadrature, positive=(True, True))
+    return losses.reshape(A.shape)
 
