@@ -276,7 +276,7 @@ class Density:
         X = frames["X"]
         w = m / jnp.sum(m)
         scale = jnp.sqrt(w.shape[0] * w) / self.sigma
-        return ((X - self.quantile_means(m)) * scale).ravel()
+        return ((X - self.quantile_means(m)) * scale[None, :]).ravel()
 
     def tree_flatten(self):
         return (self.edges, self.rho, self.sigma), self.mass_rtol
