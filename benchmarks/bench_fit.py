@@ -12,6 +12,15 @@ starts on a grid, and the model error of an off-grid t*.
 
 writes benchmarks/results/fit.json (fit_quick.json with --quick). The machine is shared:
 the load average is recorded with the numbers.
+
+    python benchmarks/bench_fit.py --general [--quick]
+
+the general fit (``jg.fit_model``) instead, into fit_general.json: a harmonic trap's (k, c)
+from 6 density histograms (100 bins) of a run with 10x the particles and dt/10, fitted at
+dt = 0.01 (errors, wall time with and without compilation); and a FunctionForce with 10
+parameters (Legendre coefficients) from positions: the cost of one loss + Jacobian
+(``jax.jacfwd``, 10 tangents) against one forward simulation, and the wall time of the whole
+fit, first call (compile + run) and a repeated call.
 """
 
 import argparse
@@ -23,7 +32,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import machine_info, wall_times, write_results  # noqa: E402
+from _common import describe, machine_info, wall_times, write_results  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 
@@ -169,10 +178,113 @@ def _table(methods, costs, multistart, basin, model):
     return "\n".join(lines)
 
 
+def _trap(t, x, p):
+    return -p["k"] * (x - p["c"])
+
+
+def _legendre(t, x, a):
+    p0, p1 = jnp.ones_like(x), x
+    f = a[0] * p0 + a[1] * p1
+    for k in range(1, a.shape[0] - 1):
+        p0, p1 = p1, ((2 * k + 1) * x * p1 - k * p0) / (k + 1)
+        f = f + a[k + 1] * p1
+    return f
+
+
+def bench_trap_density(n, repeats):
+    truth = {"k": 1.5, "c": 0.3}
+    T = np.linspace(0.15, 0.9, 6)
+    edges = np.linspace(-1.5, 1.5, 101)
+    fine = jg.from_density(lambda x: 0.4 + 0 * x, (-1.0, 1.0), 10 * n)
+    m = np.asarray(fine.m).reshape(n, 10)
+    scene = jg.Scene(m.sum(1), (np.asarray(fine.X0).reshape(n, 10) * m).sum(1) / m.sum(1),
+                     np.zeros(n))
+    X = np.asarray(jg.simulate(fine, jg.FunctionForce(_trap, truth), T[-1], 1e-3, save_at=T,
+                               outputs="X").X[1:])
+    rho = np.stack([np.histogram(x, edges, weights=np.asarray(fine.m))[0] / np.diff(edges)
+                    for x in X])
+    obs = jg.Density(edges, rho, sigma=SIGMA)
+
+    def model(p):
+        return scene, jg.FunctionForce(_trap, p)
+
+    def run():
+        return jg.fit_model(model, {"k": 1.0, "c": 0.0}, T, obs, dt=0.01,
+                            positive={"k": True, "c": False}, method="levenberg-marquardt")
+
+    res, first, best = _first_and_best(run, repeats)
+    k, c = float(res.params["k"]), float(res.params["c"])
+    return {"n_model": n, "n_data": 10 * n, "dt_fit": 0.01, "dt_data": 1e-3, "bins": 100,
+            "empty_bins_per_frame": (rho == 0).sum(axis=1).tolist(), "k": k, "c": c,
+            "k_error_pct": 100 * (k - 1.5) / 1.5, "c_error": c - 0.3,
+            "stderr": {kk: float(v) for kk, v in res.stderr.items()}, "n_iter": res.n_iter,
+            "converged": res.converged, "first_call_s": first, "run_s": best}
+
+
+def bench_ten_parameters(n, repeats):
+    truth = 0.05 * np.array([1.0, -2.0, 0.5, 1.0, -0.5, 0.3, -0.2, 0.2, 0.1, -0.1])
+    scene = jg.from_density(lambda x: 0.2 + 0 * x, (-1.0, 1.0), n)
+    t = np.linspace(0.2, 2.0, 10)
+
+    def model(a):
+        return scene, jg.FunctionForce(_legendre, a)
+
+    X = np.asarray(jg.simulate(*model(jnp.asarray(truth)), 2.0, 1e-3, save_at=t,
+                               outputs="X").X[1:])
+    X = X + SIGMA * np.random.default_rng(3).standard_normal(X.shape)
+
+    def positions(a):
+        return jg.simulate(*model(a), 2.0, 0.01, save_at=t, outputs="X").X[1:]
+
+    def residuals(a):
+        r = (positions(a) - X).ravel() / SIGMA
+        return r, r
+
+    a0 = jnp.zeros(10)
+    fns = {"simulation": jax.jit(positions),
+           "loss+Jacobian (jacfwd, 10 tangents)": jax.jit(jax.jacfwd(residuals, has_aux=True))}
+    secs = {k: _first_and_best(lambda f=f: f(a0), repeats)[2] for k, f in fns.items()}
+    costs = {k: {"s": v, "relative": v / secs["simulation"]} for k, v in secs.items()}
+
+    def run():
+        return jg.fit_model(model, jnp.zeros(10), t, jg.Positions(X, sigma=SIGMA),
+                            method="levenberg-marquardt")
+
+    res, first, best = _first_and_best(run, max(1, repeats // 3))
+    z = np.abs(np.asarray(res.params) - truth) / np.asarray(res.stderr)
+    return {"n": n, "n_params": 10, "costs": costs, "max_z": float(z.max()),
+            "n_iter": res.n_iter, "converged": res.converged, "first_call_s": first,
+            "run_s": best}
+
+
+def main_general(quick):
+    info = machine_info()
+    trap = bench_trap_density(100 if quick else 200, 2 if quick else 3)
+    ten = bench_ten_parameters(30 if quick else 60, 3 if quick else 10)
+    print(f"fit_model, {describe(info)}")
+    print(f"trap from densities (N = {trap['n_model']}, data N = {trap['n_data']} at dt 1e-3, "
+          f"fit dt 0.01): k {trap['k']:.5f} ({trap['k_error_pct']:+.3f} %), c {trap['c']:.5f} "
+          f"({trap['c_error']:+.1e}), {trap['n_iter']} iterations, first call "
+          f"{trap['first_call_s']:.1f} s, repeated {trap['run_s']:.2f} s")
+    for k, v in ten["costs"].items():
+        print(f"10-parameter FunctionForce, N = {ten['n']}: {k:38s} {1e3 * v['s']:8.2f} ms "
+              f"({v['relative']:.2f}x a simulation)")
+    print(f"10-parameter fit: {ten['n_iter']} iterations, converged {ten['converged']}, max "
+          f"|z| {ten['max_z']:.2f}, first call {ten['first_call_s']:.1f} s (target < 30 s), "
+          f"repeated {ten['run_s']:.2f} s")
+    result = {"trap_density": trap, "ten_parameters": ten,
+              "machine": info | {"load_avg_1min_at_end": os.getloadavg()[0]}}
+    print(f"wrote {write_results('fit_general', quick, result)}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 50, LM and GN only")
+    parser.add_argument("--general", action="store_true",
+                        help="the general fit (fit_model) cases instead, into fit_general.json")
     args = parser.parse_args(argv)
+    if args.general:
+        return main_general(args.quick)
     n = 50 if args.quick else 200
     methods = (("levenberg-marquardt", "gauss-newton") if args.quick else jg.inverse.METHODS)
 

@@ -348,3 +348,88 @@ plt.show()
 # are honest. The paper's left rule gives ∂X/∂t* = 0 — not a bug in autodiff, but the true
 # derivative of a staircase — so gradient-based fitting of a switching time needs a
 # quadrature that knows where the switch is.
+
+# %% [markdown]
+# ## 5 · Any parameters, density data, and which memory model
+#
+# `jg.fit` is the paper's special case of `jg.fit_model`, which fits any pytree of
+# parameters of a model `params -> (scene, force)`: here a harmonic trap
+# f = −k(x − c), a `FunctionForce`. Its observations are density histograms (what imaging
+# gives), `jg.Density(edges, rho)`, compared with the model through the 1-D
+# Wasserstein-2 distance: the model's particles at their mass labels against the
+# histogram's inverse CDF at the same labels. A density has no labels and no velocities;
+# the trap's k and c act through how the density moves and narrows between the frames.
+
+# %%
+N_TRAP = 50 if SMALL else 200
+
+
+def trap(t, x, p):
+    return -p["k"] * (x - p["c"])
+
+
+fine = jg.from_density(lambda x: 0.4 + 0 * x, (-1.0, 1.0), 10 * N_TRAP)  # the "experiment"
+m_fine = np.asarray(fine.m).reshape(N_TRAP, 10)
+scene_trap = jg.Scene(m_fine.sum(1), np.asarray(fine.X0).reshape(N_TRAP, 10).mean(1),
+                      np.zeros(N_TRAP))  # the model: 10x fewer particles, the same mass
+T_TRAP = np.linspace(0.15, 0.9, 6)
+edges = np.linspace(-1.5, 1.5, 101)
+X_fine = np.asarray(jg.simulate(fine, jg.FunctionForce(trap, {"k": 1.5, "c": 0.3}), 0.9, 1e-3,
+                                save_at=T_TRAP, outputs="X").X[1:])
+rho_obs = np.stack([np.histogram(x, edges, weights=np.asarray(fine.m))[0] / np.diff(edges)
+                    for x in X_fine])
+
+
+def trap_model(p):
+    return scene_trap, jg.FunctionForce(trap, p)
+
+
+start = time.perf_counter()
+trap_fit = jg.fit_model(trap_model, {"k": 1.0, "c": 0.0}, T_TRAP,
+                        jg.Density(edges, rho_obs, sigma=1e-3), dt=0.01,
+                        positive={"k": True, "c": False}, method="levenberg-marquardt")
+print(f"fit_model from 6 histograms in {time.perf_counter() - start:.1f} s (with compile): "
+      f"k = {float(trap_fit.params['k']):.4f} (true 1.5), "
+      f"c = {float(trap_fit.params['c']):.4f} (true 0.3), converged = {trap_fit.converged}")
+
+fig, ax = plt.subplots(figsize=(8, 3.5), constrained_layout=True)
+X_model = np.asarray(jg.simulate(*trap_model(trap_fit.params), 0.9, 0.01, save_at=T_TRAP,
+                                 outputs="X").X[1:])
+centres = 0.5 * (edges[1:] + edges[:-1])
+for j in range(len(T_TRAP)):
+    ax.stairs(rho_obs[j], edges, color=f"C{j}", alpha=0.6)
+    model_rho = np.histogram(X_model[j], edges, weights=np.asarray(scene_trap.m))[0]
+    ax.plot(centres, model_rho / np.diff(edges), ".", color=f"C{j}", ms=3)
+ax.set(xlabel="x", ylabel="density", title="observed histograms (steps) and the fitted model "
+       "(dots), t = 0.15 … 0.9")
+plt.show()
+
+# %% [markdown]
+# **Which memory model explains the data?** `jg.compare_memory` fits the same model under
+# each memory model and tabulates χ² and the information criteria AIC = χ² + 2p and
+# BIC = χ² + p ln n (Gaussian likelihood at the observations' σ; p is the same for each
+# model here, so they rank by χ², and ΔAIC > 10 is decisive). The data must be able to
+# tell: on *equal* blocks the memory models are reparametrisations of each other (without
+# memory, t* = 2 mimics adhesion with t* = 1), so we use unequal blocks (lengths 1 and
+# 0.5), data made with `memory="lagrangian"`.
+
+# %%
+scene_uneq = jg.two_blocks(N_FIT // 2, lengths=(1.0, 0.5))
+T_UNEQ = np.linspace(0.2, 4.0, 20)
+
+
+def switching_model(p):
+    return scene_uneq, jg.SwitchingForce(p["alpha"], p["t_star"])
+
+
+X_uneq = np.asarray(jg.simulate(*switching_model({"alpha": 0.5, "t_star": 1.0}), 4.0, 0.01,
+                                save_at=T_UNEQ, memory="lagrangian", outputs="X").X[1:])
+X_uneq = X_uneq + 1e-3 * np.random.default_rng(1).standard_normal(X_uneq.shape)
+start = time.perf_counter()
+comparison = jg.compare_memory(switching_model, {"alpha": 0.4, "t_star": 0.9}, T_UNEQ,
+                               jg.Positions(X_uneq, sigma=1e-3),
+                               memories=("adhesion", "lagrangian"), positive=True,
+                               method="levenberg-marquardt")
+print(f"compare_memory in {time.perf_counter() - start:.1f} s (with compile); best: "
+      f"{comparison.memories[comparison.best]!r}")
+print(comparison.table())
