@@ -44,7 +44,8 @@ from jax.flatten_util import ravel_pytree
 from ._forces import QUADRATURES
 from ._observations import OBSERVATIONS
 from ._scene import Scene
-from ._simulate import MEMORIES, simulate
+from ._models import MEMORIES, as_memory
+from ._simulate import simulate
 
 __all__ = ["FitModelResult", "MemoryComparison", "fit_model", "compare_memory", "METHODS"]
 
@@ -332,10 +333,11 @@ def _method_key(method):
 
 
 def _check_memory(memory, name="memory"):
-    if isinstance(memory, str):
-        return _check_choice(memory, name, MEMORIES)
-    if memory is None or isinstance(memory, (bytes, int, float, np.ndarray)):
-        raise TypeError(f"{name} must be one of {MEMORIES} or a memory model, got {memory!r}")
+    try:
+        as_memory(memory)
+    except ValueError:
+        raise ValueError(f"{name} must be one of {MEMORIES} or a memory model instance, got "
+                         f"{memory!r}") from None
     return memory
 
 
@@ -485,8 +487,8 @@ def fit_model(model, params0, t_obs, observations, *, dt=0.01, memory="adhesion"
       observations: a :class:`Positions`, :class:`Velocities` or :class:`Density` with T
         rows, or a list of them (each with its ``sigma``: the residuals are divided by it).
       dt: largest simulation step.
-      memory: the memory model when ``model`` returns none: "adhesion", "lagrangian", or a
-        memory-model pytree (anything :func:`simulate` accepts as ``memory``).
+      memory: the memory model when ``model`` returns none: a registered name ("adhesion",
+        "lagrangian", ...) or a memory-model instance (anything :func:`simulate` accepts).
       quadrature: force quadrature (``"exact"`` for the true derivative in a switching time).
       method: "gauss-newton", "levenberg-marquardt", "lbfgs", "adam"; or an
         ``optax.GradientTransformation`` (run on the loss); or a jaxopt least-squares solver
