@@ -57,8 +57,11 @@ def build_parser():
     s.add_argument("--x64", action="store_true", help="run in float64")
     s.add_argument("--out", required=True, help="output FILE.npz")
 
-    f = sub.add_parser("fit", help="fit alpha and t* to an observed trajectory (.npz)")
-    f.add_argument("observed", help="OBSERVED.npz with keys t, X, m, X0 (as written by simulate)")
+    f = sub.add_parser("fit", help="fit alpha and t* to an observed trajectory or density (.npz)")
+    f.add_argument("observed", help="OBSERVED.npz: a trajectory with keys t, X, m, X0 (as "
+                   "written by simulate), or density histograms with keys t [T], edges "
+                   "[B+1], rho [T, B] (mass per bin / width), m, X0 [n], optional U0, "
+                   "rho_max, sigma (fitted through the Wasserstein-2 distance)")
     f.add_argument("--particles", default=None, help="comma-separated particle indices")
     f.add_argument("--init", type=_floats, default=[0.3, 0.7], help="initial alpha,t_star")
     f.add_argument("--dt", type=float, default=0.01)

@@ -16,7 +16,13 @@ import runpy
 import sys
 from pathlib import Path
 
-from ._io import atomic_write, load_trajectory_npz, save_trajectory_npz
+from ._io import (
+    atomic_write,
+    is_density_npz,
+    load_density_npz,
+    load_trajectory_npz,
+    save_trajectory_npz,
+)
 
 __all__ = ["UsageError", "reproduce", "simulate_to_file", "cli_fit", "bench"]
 
@@ -91,36 +97,58 @@ _FIT_PARAMS = ("alpha", "t_star")
 def cli_fit(args):
     """``jgranular fit OBSERVED.npz``: print the estimates and standard errors; JSON to --out.
 
-    The file is read by :func:`jgranular._io.load_trajectory_npz` (the one reader: real
-    floating-point arrays only; the scene's U0 is the stored U0, else U_free[0] when
-    t[0] = 0, else 0). The observations are the positions X at the saved times t > 0 of the
-    particles ``--particles`` (all by default).
+    Two kinds of file. A trajectory (written by ``jgranular simulate``) is read by
+    :func:`jgranular._io.load_trajectory_npz` (the one reader: real floating-point arrays
+    only; the scene's U0 is the stored U0, else U_free[0] when t[0] = 0, else 0); the
+    observations are the positions X at the saved times t > 0 of the particles
+    ``--particles`` (all by default). A density file (keys t, edges, rho, m, X0, and
+    optionally U0, rho_max, sigma: :func:`jgranular._io.load_density_npz`) is fitted through
+    the Wasserstein-2 distance of ``jgranular.Density`` with ``jgranular.fit_model``.
     """
     import jgranular as jg
 
     if len(args.init) != 2:
         raise UsageError(f"jgranular fit: --init needs two numbers alpha,t_star, got {args.init}")
-    traj, scene, _ = load_trajectory_npz(args.observed)
-    particles = _parse_particles(args.particles, scene.n)
-    keep = traj.t > 0
-    X = traj.X[keep] if particles is None else traj.X[keep][:, particles]
-    force = jg.SwitchingForce(args.init[0], args.init[1], args.x_switch)
-    res = jg.fit(scene, force, traj.t[keep], X, particles=particles, dt=args.dt,
-                 memory=args.memory, method=args.method)
+    if is_density_npz(args.observed):
+        if args.particles is not None:
+            raise UsageError("jgranular fit: --particles does not apply to a density file "
+                             "(a density has no labels)")
+        t_obs, density, scene = load_density_npz(args.observed)
+        particles, kind = None, "density"
 
-    estimates = {name: {"value": _finite_or_none(getattr(res.force, name)),
-                        "stderr": _finite_or_none(getattr(res.stderr, name))}
-                 for name in _FIT_PARAMS}
+        def model(p, scene=scene):
+            return scene, jg.SwitchingForce(p[0], p[1], args.x_switch)
+
+        general = jg.fit_model(model, tuple(args.init), t_obs, density, dt=args.dt,
+                               memory=args.memory, method=args.method, positive=True)
+        values = dict(zip(_FIT_PARAMS, general.params, strict=True))
+        errors = dict(zip(_FIT_PARAMS, general.stderr, strict=True))
+        res, n_obs = general, density.count(scene.n)
+    else:
+        traj, scene, _ = load_trajectory_npz(args.observed)
+        particles = _parse_particles(args.particles, scene.n)
+        keep = traj.t > 0
+        X = traj.X[keep] if particles is None else traj.X[keep][:, particles]
+        force = jg.SwitchingForce(args.init[0], args.init[1], args.x_switch)
+        res = jg.fit(scene, force, traj.t[keep], X, particles=particles, dt=args.dt,
+                     memory=args.memory, method=args.method)
+        values = {name: getattr(res.force, name) for name in _FIT_PARAMS}
+        errors = {name: getattr(res.stderr, name) for name in _FIT_PARAMS}
+        n_obs, kind = int(X.size), "positions"
+
+    estimates = {name: {"value": _finite_or_none(values[name]),
+                        "stderr": _finite_or_none(errors[name])} for name in _FIT_PARAMS}
     for name, e in estimates.items():
-        print(f"{name:8s} = {e['value']:.6g} +/- {getattr(res.stderr, name):.2g}")
+        print(f"{name:8s} = {float(values[name]):.6g} +/- {float(errors[name]):.2g}")
+    what = "W2^2 / sigma^2 per particle" if kind == "density" else "mean squared residual"
     status = "converged" if res.converged else "NOT converged"
-    print(f"loss (mean squared residual) {float(res.loss):.3e}, {res.n_iter} iterations, {status}")
+    print(f"loss ({what}) {float(res.loss):.3e}, {res.n_iter} iterations, {status}")
     if args.out is not None:
         payload = {
-            "observed": str(args.observed), "method": args.method, "memory": args.memory,
-            "dt": args.dt, "init": list(args.init), "x_switch": args.x_switch,
-            "particles": particles, "n_obs": int(X.size), "estimates": estimates,
-            "loss": _finite_or_none(res.loss), "n_iter": res.n_iter,
+            "observed": str(args.observed), "observations": kind, "method": args.method,
+            "memory": args.memory, "dt": args.dt, "init": list(args.init),
+            "x_switch": args.x_switch, "particles": particles, "n_obs": n_obs,
+            "estimates": estimates, "loss": _finite_or_none(res.loss), "n_iter": res.n_iter,
             "converged": res.converged,
         }
         atomic_write(args.out, lambda fh: fh.write(json.dumps(payload, indent=2).encode()))

@@ -18,6 +18,12 @@ meta_*     any         numeric metadata (e.g. ``meta_alpha``), returned in ``met
 ========== =========== ===================================================================
 
 Every array is real floating point; on loading they are cast to the dtype of ``X``.
+
+Density files (:func:`load_density_npz`, for ``jgranular fit`` from imaging-like data): one
+``np.savez`` archive with ``t`` [T] (observation times, increasing, > 0), ``edges`` [B + 1]
+(bin edges, increasing), ``rho`` [T, B] (mass per bin over bin width, as
+``jgranular.Density``), the scene ``m``, ``X0`` [n] and optionally ``U0`` [n], ``rho_max``
+([] or [n]) and ``sigma`` [] (the noise level of the quantile positions, default 1).
 Anything else (missing or unknown keys, pickled objects, wrong shapes, NaN/inf, times out of
 order, a scene that violates ρ ≤ ρ*) raises a ``ValueError`` that names the file and the key.
 """
@@ -32,7 +38,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["atomic_write", "save_trajectory_npz", "load_trajectory_npz", "TrajectoryFile"]
+__all__ = ["atomic_write", "save_trajectory_npz", "load_trajectory_npz", "TrajectoryFile",
+           "save_density_npz", "load_density_npz", "DensityFile", "is_density_npz"]
 
 _FRAMES = ("X", "U", "U_free", "Gamma")
 _REQUIRED = ("t", "X", "m", "X0")
@@ -143,6 +150,19 @@ def _scene_from(a, source):
         raise ValueError(f"{source}: {e}") from None
 
 
+def _read_archive(source, what="a trajectory"):
+    """{key: numpy array} of the .npz archive at ``source`` (no pickles)."""
+    with open(source, "rb") as fh:  # FileNotFoundError etc. pass through as they are
+        magic = fh.read(6)
+        if magic.startswith(b"\x93NUMPY"):
+            raise ValueError(f"{source}: a single .npy array, not an .npz archive of {what}")
+        if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+            raise ValueError(f"{source}: not an .npz archive (no zip header; "
+                             f"the file starts with {magic!r})")
+        fh.seek(0)
+        return _read_members(fh, source)
+
+
 def _read_members(fh, source):
     try:
         archive = np.load(fh, allow_pickle=False)
@@ -191,15 +211,7 @@ def load_trajectory_npz(path):
     from ._trajectory import Trajectory
 
     source = os.fspath(path)
-    with open(source, "rb") as fh:  # FileNotFoundError etc. pass through as they are
-        magic = fh.read(6)
-        if magic.startswith(b"\x93NUMPY"):
-            raise ValueError(f"{source}: a single .npy array, not an .npz archive of a trajectory")
-        if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
-            raise ValueError(f"{source}: not an .npz archive (no zip header; "
-                             f"the file starts with {magic!r})")
-        fh.seek(0)
-        arrays = _read_members(fh, source)
+    arrays = _read_archive(source)
     a, meta = _validated(arrays, source)
     scene = _scene_from(a, source)
     traj = Trajectory(t=a["t"], X=a["X"], U=a.get("U"), U_free=a.get("U_free"),
@@ -237,3 +249,84 @@ def save_trajectory_npz(path, traj, scene, *, meta=None):
     source = os.fspath(path)
     _validated(arrays, source)
     atomic_write(source, lambda fh: np.savez(fh, **arrays))
+
+
+_DENSITY_REQUIRED = ("t", "edges", "rho", "m", "X0")
+_DENSITY_OPTIONAL = ("U0", "rho_max", "sigma")
+
+
+class DensityFile(NamedTuple):
+    """What :func:`load_density_npz` returns."""
+
+    t: np.ndarray  # [T]
+    density: object  # jgranular.Density
+    scene: object  # jgranular.Scene
+
+
+def is_density_npz(path):
+    """Whether the .npz archive at ``path`` holds a density (an ``rho`` key), not a
+    trajectory; False for anything that is not a readable archive."""
+    try:
+        with np.load(os.fspath(path), allow_pickle=False) as z:
+            return "rho" in z.files and "edges" in z.files
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, AttributeError):
+        return False
+
+
+def load_density_npz(path):
+    """Read and validate a density file (see the module docstring for its keys).
+
+    Returns:
+      :class:`DensityFile` ``(t, density, scene)``.
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not an .npz archive or not a valid density file (names the file and key).
+    """
+    from ._observations import Density
+    from ._scene import Scene
+
+    source = os.fspath(path)
+    arrays = _read_archive(source, "a density")
+    keys = set(arrays)
+    missing = [k for k in _DENSITY_REQUIRED if k not in keys]
+    unknown = sorted(keys - set(_DENSITY_REQUIRED) - set(_DENSITY_OPTIONAL))
+    if missing or unknown:
+        raise ValueError(f"{source}: not a jgranular density file (missing {missing}, unknown "
+                         f"{unknown}; expected {list(_DENSITY_REQUIRED)} and optionally "
+                         f"{list(_DENSITY_OPTIONAL)})")
+    for k, v in arrays.items():
+        if v.dtype.kind != "f":
+            raise ValueError(f"{source}: '{k}' must be a real floating-point array, got dtype "
+                             f"{v.dtype}")
+    t, m, X0 = arrays["t"], arrays["m"], arrays["X0"]
+    if t.ndim != 1 or t.size == 0 or not np.all(np.isfinite(t)) or t[0] <= 0 or np.any(
+            np.diff(t) <= 0):
+        raise ValueError(f"{source}: 't' must be a non-empty 1-D array of finite times, "
+                         f"increasing from t[0] > 0, got {t}")
+    if arrays["rho"].ndim != 2 or arrays["rho"].shape[0] != t.size:
+        raise ValueError(f"{source}: 'rho' must have shape [T, B] with T = {t.size}, got "
+                         f"{list(arrays['rho'].shape)}")
+    sigma = arrays.get("sigma", np.asarray(1.0))
+    if sigma.shape != ():
+        raise ValueError(f"{source}: 'sigma' must be a scalar, got shape {list(sigma.shape)}")
+    try:
+        scene = Scene(m, X0, arrays.get("U0", np.zeros_like(X0)), arrays.get("rho_max"))
+        density = Density(arrays["edges"], arrays["rho"], sigma=float(sigma))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: {e}") from None
+    return DensityFile(t, density, scene)
+
+
+def save_density_npz(path, t, edges, rho, scene, *, sigma=1.0):
+    """Write a density file (atomically); checked as :func:`load_density_npz` reads it."""
+    from ._observations import Density
+
+    Density(edges, rho, sigma=sigma)  # the same checks as on loading
+    arrays = {"t": np.asarray(t, float), "edges": np.asarray(edges, float),
+              "rho": np.asarray(rho, float), "m": np.asarray(scene.m),
+              "X0": np.asarray(scene.X0), "U0": np.asarray(scene.U0),
+              "sigma": np.asarray(float(sigma))}
+    if scene.rho_max is not None:
+        arrays["rho_max"] = np.asarray(scene.rho_max)
+    atomic_write(os.fspath(path), lambda fh: np.savez(fh, **arrays))

@@ -7,12 +7,16 @@ numerical reference, the eager checks (with a check that nothing was compiled), 
 method, a FunctionForce coverage test and the memory-model attribution.
 """
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jgranular as jg
+from jgranular._cli import main
+from jgranular._io import load_density_npz, save_density_npz
 
 SIGMA = 1e-3
 
@@ -424,3 +428,54 @@ def test_switching_force_from_tracers_of_a_finer_run():
     for name, true in (("alpha", 0.5), ("t_star", 1.0)):
         est, se = float(res.params[name]), float(res.stderr[name])
         assert abs(est - true) < 0.01 * true and abs(est - true) < 3 * se, (name, est, se)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _density_file(path, scene, t, edges, sigma=SIGMA):
+    X = np.asarray(jg.simulate(scene, jg.SwitchingForce(0.5, 1.0), float(t[-1]), 0.01,
+                               save_at=t, outputs="X").X[1:])
+    rho = _histograms(X, np.asarray(scene.m), edges)
+    save_density_npz(path, t, edges, rho, scene, sigma=sigma)
+
+
+@pytest.mark.slow
+def test_cli_fit_from_a_density_file(tmp_path, capsys):
+    scene = jg.two_blocks(200, lengths=(1.0, 0.5))
+    path, out = tmp_path / "density.npz", tmp_path / "fit.json"
+    _density_file(path, scene, np.linspace(0.25, 3.0, 12), np.linspace(-1.5, 1.5, 121))
+    rc = main(["fit", str(path), "--init", "0.3,0.7", "--method", "levenberg-marquardt",
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert "alpha" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["observations"] == "density" and doc["converged"] and doc["n_obs"] == 12 * 200
+    for name, true in (("alpha", 0.5), ("t_star", 1.0)):
+        assert abs(doc["estimates"][name]["value"] - true) < 0.01 * true, doc["estimates"]
+
+
+def test_cli_density_file_errors(tmp_path, capsys):
+    scene = jg.two_blocks(10)
+    edges = np.linspace(-1.5, 1.5, 7)
+    rho = np.full((2, 6), float(scene.mass) / 3.0)
+    good = tmp_path / "good.npz"
+    save_density_npz(good, [0.5, 1.0], edges, rho, scene)
+    bad_edges = tmp_path / "bad_edges.npz"
+    np.savez(bad_edges, t=np.array([0.5, 1.0]), edges=edges[::-1].copy(), rho=rho,
+             m=np.asarray(scene.m), X0=np.asarray(scene.X0))
+    heavy = tmp_path / "heavy.npz"
+    np.savez(heavy, t=np.array([0.5, 1.0]), edges=edges, rho=3 * rho, m=np.asarray(scene.m),
+             X0=np.asarray(scene.X0))
+    extra = tmp_path / "extra.npz"
+    np.savez(extra, t=np.array([0.5, 1.0]), edges=edges, rho=rho, m=np.asarray(scene.m),
+             X0=np.asarray(scene.X0), colour=np.ones(1))
+    cases = [(bad_edges, [], "edges must be strictly increasing"),
+             (heavy, [], "mass_rtol"), (extra, [], "unknown"),
+             (good, ["--particles", "0,1"], "no labels"),
+             (good, ["--init=-0.3,0.7"], "positive")]
+    for path, more, match in cases:
+        assert main(["fit", str(path), *more]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "jgranular fit" in err and match in err, err
+    assert load_density_npz(good).density.n_times == 2
