@@ -268,9 +268,7 @@ class Density:
 
     def quantile_means(self, m):
         """Q̄_i: the histogram's quantile function averaged over each particle's labels, [T, n]."""
-        edges = self.edges.astype(m.dtype)
-        rho = self.rho.astype(m.dtype)
-        return jax.vmap(lambda r: _quantile_means(edges, r, m))(rho)
+        return _quantile_means_frames(self.edges.astype(m.dtype), self.rho.astype(m.dtype), m)
 
     def residuals(self, frames, m):
         X = frames["X"]
@@ -325,5 +323,8 @@ def _quantile_means(edges, rho, m):
     S_prev = jnp.concatenate([jnp.zeros(1, S.dtype), S[:-1]])
     return (P(S) - P(S_prev)) / w
 
+
+# one compiled program for all frames (op by op, the eager calls took seconds)
+_quantile_means_frames = jax.jit(jax.vmap(_quantile_means, in_axes=(None, 0, None)))
 
 OBSERVATIONS = (Positions, Velocities, Density)
