@@ -117,7 +117,7 @@ class _SwitchingModel:
             X0 = X0 + jnp.where(self.left, -0.5, 0.5) * (params["gap"] - self.gap0)
         if "U0_left" in params:
             U0 = jnp.where(self.left, params["U0_left"], params["U0_right"])
-        return Scene(scene.m, X0, U0, scene.rho_max), force
+        return scene.replace(X0=X0, U0=U0), force
 
     def tree_flatten(self):
         return (self.scene, self.force, self.left, self.gap0), self.names
