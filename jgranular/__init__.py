@@ -13,14 +13,17 @@ from ._forces import Force as Force
 from ._forces import FunctionForce as FunctionForce
 from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
+from ._forces import gravity as gravity
 from ._lagrangian import Lagrangian as Lagrangian
 from ._memory import MemoryModel as MemoryModel
+from ._nomemory import NoMemory as NoMemory
 from ._observables import EulerianFields as EulerianFields
 from ._observables import eulerian as eulerian
 from ._observables import momentum as momentum
 from ._projection import isotonic_regression as isotonic_regression
 from ._projection import project as project
 from ._scene import Scene as Scene
+from ._scene import column as column
 from ._scene import from_density as from_density
 from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks

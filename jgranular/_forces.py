@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from ._checks import leaf_values, named_leaves, scalar_dtype, scalar_leaf
 
-__all__ = ["Force", "SwitchingForce", "FunctionForce", "ZeroForce", "QUADRATURES"]
+__all__ = ["Force", "SwitchingForce", "FunctionForce", "ZeroForce", "gravity", "QUADRATURES"]
 
 QUADRATURES = ("exact", "left", "midpoint")
 
@@ -198,3 +198,20 @@ class ZeroForce(Force):
 
 
 _pytree(ZeroForce, ())
+
+
+def _gravity(t, x, g):
+    return jnp.zeros_like(x) - g
+
+
+def gravity(g=1.0):
+    """A uniform force −g (towards −x, the floor of ``jg.column``): a
+    :class:`FunctionForce` blind to positions, whose step integrals are exact (the midpoint
+    rule is exact for a constant), with ``g`` its differentiable leaf ``params``.
+
+    >>> import jgranular as jg
+    >>> jg.gravity(9.81)(0.0, jnp.zeros(2)).tolist()
+    [-9.81, -9.81]
+    """
+    return FunctionForce(_gravity, scalar_leaf(g, "g", allow_inf=False),
+                         position_dependent=False)

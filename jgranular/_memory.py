@@ -203,7 +203,9 @@ def potential(sys, U, U_free, pools):
     G = segmented_cumsum(d, pools.starts)
     at_lo, at_hi = wall_masks(pools)
     zero = jnp.zeros_like(G)
-    total = jnp.sum(jnp.where(at_lo, d, zero))
+    # the pool's total is its running sum at its last particle, so Γ is exactly 0 at its top
+    last_lo = at_lo & ~jnp.concatenate([at_lo[1:], jnp.zeros((1,), bool)])
+    total = jnp.sum(jnp.where(last_lo, G, zero))
     both = at_lo[-1] & pools.right  # one pool from wall to wall
     top = jnp.maximum(jnp.max(jnp.where(at_lo, G, -jnp.inf)), 0.0)
     reaction = jnp.where(both, -top, -total)

@@ -9,10 +9,12 @@ from __future__ import annotations
 from ._adhesion import Adhesion
 from ._lagrangian import Lagrangian
 from ._memory import MemoryModel
+from ._nomemory import NoMemory
 
 REGISTRY = {
     "adhesion": Adhesion,
     "lagrangian": Lagrangian,
+    "none": NoMemory,
 }
 
 MEMORIES = tuple(REGISTRY)

@@ -10,7 +10,7 @@ import numpy as np
 
 from ._checks import integer, is_concrete, scene_arrays, scene_values, scene_walls
 
-__all__ = ["Scene", "two_blocks", "heterogeneous", "from_density"]
+__all__ = ["Scene", "two_blocks", "heterogeneous", "from_density", "column"]
 
 
 def _project(X0, m, rho_max, walls):
@@ -176,6 +176,46 @@ def two_blocks(n=2000, lengths=(1.0, 1.0), gap=0.2048, density=1.0, *, rho_max=N
     dt = _default_dtype(dtype)
     rho = None if rho_max is None else jnp.asarray(rho_max, dt)
     return Scene(jnp.asarray(m, dt), jnp.asarray(X0, dt), jnp.zeros(n, dt), rho)
+
+
+def column(n=100, *, density=0.5, height=1.0, floor=0.0, lift=0.0, ceiling=None,
+           rho_max=None, dtype=None):
+    """A column of n equal particles at rest above a floor (a left wall), at uniform density.
+
+    The column fills [floor + lift, floor + lift + height] at ``density`` (each particle's
+    cell is height/n wide, m = density·height/n), so under gravity (``jg.gravity(g)``) it
+    falls and packs on the floor from the bottom up (``jg.exact.column``).
+
+    Args:
+      n: number of particles (≥ 1).
+      density: ρ0 ≤ ρ* of the column.
+      height: its length (> 0).
+      floor: the position of the floor (the left wall).
+      lift: the gap (≥ 0) between the floor and the column's lowest cell edge.
+      ceiling: an optional right wall (≥ the column's top); None: none.
+      rho_max: ρ* (None: 1).
+      dtype: float dtype (default: JAX's default float).
+
+    >>> import jgranular as jg
+    >>> s = jg.column(4, density=0.5, height=1.0)
+    >>> s.X0.tolist(), float(s.walls[0])
+    ([0.125, 0.375, 0.625, 0.875], 0.0)
+    """
+    n = integer(n, "n")
+    for name, v in (("density", density), ("height", height)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be positive and finite, got {v}")
+    for name, v in (("floor", floor), ("lift", lift)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v}")
+    if lift < 0:
+        raise ValueError(f"lift must be >= 0, got {lift}")
+    dt = _default_dtype(dtype)
+    X0 = floor + lift + (np.arange(n) + 0.5) * (height / n)
+    m = np.full(n, density * height / n)
+    rho = None if rho_max is None else jnp.asarray(rho_max, dt)
+    return Scene(jnp.asarray(m, dt), jnp.asarray(X0, dt), jnp.zeros(n, dt), rho,
+                 walls=(floor, ceiling))
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)

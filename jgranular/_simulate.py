@@ -130,6 +130,13 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
       projection of U_free and Γ ≤ 0 (the paper's printed four-phase solution).
     - ``"lagrangian"``: X_t = P(X0 + ∫_0^t U_free ds), the paper's definition; U is the pool
       mean of U_free and Γ may be > 0.
+    - ``"none"``: no memory (eq. ``stickyblocks``): X^{n+1} = P(X^n + h U^n + ∫∫f), U reset
+      to the tangent-cone projection of U^n + ∫f at every step; Γ ≡ 0.
+
+    Walls (``Scene(..., walls=(left, right))``) bound the positions in every model: P is then
+    the projection onto the admissible set inside the walls (the clipped isotonic
+    regression), a pool on a wall can only leave it, and ``Trajectory.wall_reaction`` holds
+    Γ at the walls (their accumulated reactions).
 
     ``U_free^{n+1} = U_free^n + ∫ f(s, X_n) ds`` in every model; ``docs/model.md`` derives
     the scheme and lists the exact solutions it reproduces. Save times are landed on exactly:
@@ -153,8 +160,8 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
       t_final: final time (≥ 0).
       dt: largest time step (> 0).
       save_at: increasing save times in [0, t_final]; t = 0 is always saved. None: every step.
-      memory: a registered name (``"adhesion"``, ``"lagrangian"``) or a memory-model
-        instance.
+      memory: a registered name (``"adhesion"``, ``"lagrangian"``, ``"none"``) or a
+        memory-model instance.
       quadrature: ``"exact"``, ``"left"`` or ``"midpoint"`` (``jgranular._forces``).
       outputs: the fields to compute; the others come back None (a run for X only skips the
         U and Γ work).
@@ -170,7 +177,8 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
         checks always run).
 
     Returns:
-      :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n].
+      :class:`Trajectory` with t [T] and X, U, U_free, Gamma [T, n] (and wall_reaction
+      [T, 2] for a scene with walls).
 
     Raises:
       ValueError, TypeError: a bad argument, named, before anything is compiled.

@@ -1,8 +1,11 @@
 """Closed-form solutions to test against (numpy float64, whatever JAX's precision).
 
-- :func:`two_blocks`: two equal blocks under the paper's switching force, both memory models,
-  any t* (contact before or after t*, or no contact at all).
+- :func:`two_blocks`: two equal blocks under the paper's switching force, every memory
+  model, any t* (contact before or after t*, or no contact at all).
 - :func:`heterogeneous`: the paper's variable-ρ* scene and its growing congested zone.
+- :func:`wall_particle`: one particle at a wall under the switching force (Maury's gluey
+  particle), every memory model.
+- :func:`column`: a column released at rest above a floor under gravity; the pile grows.
 
 Each returns a :class:`jgranular.Trajectory` of numpy arrays with the fields of a simulation.
 Derivations: the project README ("The model") and ``shared/reference/MODEL.md`` §4.
@@ -16,7 +19,15 @@ import numpy as np
 
 from ._trajectory import Trajectory
 
-__all__ = ["two_blocks", "heterogeneous", "contact_time", "release_time", "block_gap"]
+__all__ = ["two_blocks", "heterogeneous", "wall_particle", "column", "contact_time",
+           "release_time", "block_gap"]
+
+MEMORIES = ("adhesion", "lagrangian", "none")
+
+
+def _check_memory(memory):
+    if memory not in MEMORIES:
+        raise ValueError(f"memory must be one of {MEMORIES}, got {memory!r}")
 
 
 def _free_displacement(alpha, t_star, t):
@@ -54,9 +65,15 @@ def contact_time(alpha, t_star, gap):
 
 
 def release_time(alpha, t_star, gap, memory="adhesion"):
-    """When the stuck blocks separate: 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian)."""
-    if math.isinf(contact_time(alpha, t_star, gap)) or math.isinf(t_star):
+    """When the stuck blocks separate: 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian),
+    t* (none; or the contact time itself when the blocks meet after t*, already pulled
+    apart)."""
+    _check_memory(memory)
+    tc = contact_time(alpha, t_star, gap)
+    if math.isinf(tc) or math.isinf(t_star):
         return math.inf
+    if memory == "none":
+        return max(t_star, tc)
     if memory == "adhesion":
         return 2 * t_star
     return 2 * t_star + math.sqrt(max(2 * t_star**2 - gap / alpha, 0.0))
@@ -100,13 +117,17 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
     stuck U = 0 and Γ = −D'(t)·min(M_i, M − M_i) (M_i: mass up to the right edge of cell i).
     ``adhesion``: stuck on [t_c, 2t*], then X = X0 + σ(g/2 − α(t − 2t*)²/2).
     ``lagrangian``: X = X0 + σ·min(D, g/2), released at 2t* + sqrt(2t*² − g/α).
+    ``none``: the velocity is reset at contact, so the blocks are released at t_r = t* (or
+    at t_c, when they meet after t*) from rest: X = X0 + σ(g/2 − α(t − t_r)²/2); Γ ≡ 0. The
+    scheme reproduces this to round-off when t* is on the time grid and t_c ≤ t* (a contact
+    after t* is resolved to O(dt) by the step that makes it).
     At t = t_c, U and Γ jump (the right limit is returned).
 
     Args:
       scene: two equal blocks (e.g. from :func:`jgranular.two_blocks`).
       force: the SwitchingForce (α, t*, x_switch).
       t: times [T].
-      memory: "adhesion" or "lagrangian".
+      memory: "adhesion", "lagrangian" or "none".
 
     >>> import jgranular as jg
     >>> s = jg.two_blocks(100)
@@ -114,8 +135,7 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
     >>> round(float(ex.X[1, 0] - ex.X[0, 0]), 4)
     0.1024
     """
-    if memory not in ("adhesion", "lagrangian"):
-        raise ValueError(f"memory must be 'adhesion' or 'lagrangian', got {memory!r}")
+    _check_memory(memory)
     alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
     _check_closed_form(alpha, t_star)
     left, g, m = _blocks(scene, xs)
@@ -131,14 +151,19 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
     M = np.cumsum(m)
     lever = np.minimum(M, M[-1] - M)
     U_free = sigma * dD
+    U = np.where(stuck, 0.0, U_free)
     if memory == "adhesion":
         after = sigma * (0.5 * g - 0.5 * alpha * (tt - 2 * t_star) ** 2)
         disp = np.where(tt < tc, sigma * D, np.where(stuck, sigma * 0.5 * g, after))
-    else:
+    elif memory == "lagrangian":
         disp = sigma * np.where(tt >= tc, np.minimum(D, 0.5 * g), D)
+    else:  # none: from rest at t_r, pulled apart by −σα
+        late = tt - (tr if math.isfinite(tr) else 0.0)
+        after = sigma * (0.5 * g - 0.5 * alpha * late**2)
+        disp = np.where(tt < tc, sigma * D, np.where(stuck, sigma * 0.5 * g, after))
+        U = np.where(tt < tc, U_free, np.where(stuck, 0.0, -sigma * alpha * late))
     X = X0 + disp
-    U = np.where(stuck, 0.0, U_free)
-    Gamma = np.where(stuck, -dD * lever, 0.0)
+    Gamma = np.where(stuck, -dD * lever, 0.0) if memory != "none" else np.zeros_like(X)
     return Trajectory(t=t, X=X, U=U, U_free=U_free, Gamma=Gamma + 0.0 * X)
 
 
@@ -180,3 +205,128 @@ def heterogeneous(scene, t, *, alpha=0.5):
         0.0,
     )
     return Trajectory(t=t[:, 0], X=X, U=U, U_free=U_free, Gamma=Gamma)
+
+
+def wall_particle(scene, force, t, *, memory="adhesion"):
+    """Exact solution for one particle at a left wall under a :class:`~jgranular.SwitchingForce`
+    (Maury's gluey particle, eq. ``glueyparticle``).
+
+    The particle starts at rest at the gap q0 = X0 − w/2 − left (w = m/ρ*), on the side
+    x ≥ x_switch where the force is −α (towards the wall) until t* and +α after. It is half
+    of the equal two-block problem with g = 2q0 (the wall is the blocks' mirror plane): free
+    gap q0 − D(t), contact at t1 = sqrt(2q0/α) (:func:`contact_time` with g = 2q0), release
+    at 2t* (adhesion), t* (none), 2t* + sqrt(2t*² − 2q0/α) (lagrangian, where
+    q(t) = max(0, q0 − D(t))). While stuck U = 0 and the wall's reaction is Maury's
+    γ = m·u_free ≤ 0 (adhesion; 0 for none). Γ at the particle's right (free) edge is 0.
+
+    Args:
+      scene: one particle, at rest, with a left wall (``Scene(..., walls=(left, ...))``).
+      force: the SwitchingForce, with x_switch ≤ left + w/2 (the particle never crosses it).
+      t: times [T].
+      memory: "adhesion", "lagrangian" or "none".
+
+    Returns:
+      :class:`jgranular.Trajectory` with X, U, U_free, Gamma [T, 1] and wall_reaction [T, 2].
+
+    >>> import jgranular as jg
+    >>> s = jg.Scene([1.0], [0.6], [0.0], walls=(0.0, None))
+    >>> ex = jg.exact.wall_particle(s, jg.SwitchingForce(0.5, 1.0, x_switch=0.0), [1.0])
+    >>> float(ex.X[0, 0]), float(ex.wall_reaction[0, 0])
+    (0.5, -0.5)
+    """
+    _check_memory(memory)
+    alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
+    _check_closed_form(alpha, t_star)
+    if np.shape(scene.X0) != (1,) or scene.walls[0] is None:
+        raise ValueError("the closed form needs one particle and a left wall")
+    m = float(np.asarray(scene.m)[0])
+    rho = 1.0 if scene.rho_max is None else float(np.reshape(np.asarray(scene.rho_max), -1)[0])
+    w = m / rho
+    left = float(np.asarray(scene.walls[0]))
+    X0 = float(np.asarray(scene.X0)[0])
+    if float(np.asarray(scene.U0)[0]) != 0.0:
+        raise ValueError("the closed form needs the particle at rest (U0 = 0)")
+    if xs > left + 0.5 * w:
+        raise ValueError(f"the closed form needs x_switch <= left + w/2 = {left + 0.5 * w}, "
+                         f"got {xs}")
+    q0 = X0 - 0.5 * w - left
+    t = np.atleast_1d(np.asarray(t, float))
+    D, dD = _free_displacement(alpha, t_star, t)
+    tc = contact_time(alpha, t_star, 2 * q0)
+    tr = release_time(alpha, t_star, 2 * q0, memory)
+    u_free = -dD
+    stuck = (t >= tc) & (t < tr)
+    if memory == "lagrangian":
+        q = np.maximum(q0 - D, 0.0)
+        U = np.where(stuck, 0.0, u_free)
+    else:
+        late = t - (tr if math.isfinite(tr) else 0.0)
+        if memory == "adhesion":
+            q_after, u_after = 0.5 * alpha * late**2, u_free
+        else:
+            q_after, u_after = 0.5 * alpha * late**2, alpha * late
+        q = np.where(t < tc, q0 - D, np.where(stuck, 0.0, q_after))
+        U = np.where(t < tc, u_free, np.where(stuck, 0.0, u_after))
+    gamma = np.where(stuck, m * u_free, 0.0) if memory != "none" else np.zeros_like(t)
+    X = left + 0.5 * w + q
+    walls = np.stack([gamma, np.zeros_like(t)], axis=-1)
+    return Trajectory(t=t, X=X[:, None], U=U[:, None], U_free=u_free[:, None],
+                      Gamma=np.zeros((t.size, 1)), wall_reaction=walls)
+
+
+def column(scene, g, t, *, memory="adhesion"):
+    """Exact solution for a column released at rest above a floor under gravity g.
+
+    Everything falls together, X_i = X0_i − g t²/2, and the pile grows from the floor:
+    particle i lands, at rest for good, when its free fall meets its packed position
+    P_i = left + Σ_{j<i} w_j + w_i/2 (w = m/ρ*), at t_i = sqrt(2(X0_i − P_i)/g). In the pile
+    U = 0 and U_free = −g t; Γ is summed from the pile's free top,
+    Γ_i = −g t Σ_{j > i, landed} m_j, and the floor's reaction is −g t·(landed mass)
+    (adhesion and lagrangian alike: nothing is ever released). ``none``: Γ ≡ 0. The scheme
+    is exact to round-off for any dt (free flight exact, a landing is a clipping).
+
+    Args:
+      scene: at rest with a left wall (the floor), e.g. :func:`jgranular.column`.
+      g: gravity (> 0), the force −g of ``jgranular.gravity(g)``.
+      t: times [T].
+      memory: "adhesion", "lagrangian" or "none".
+
+    Returns:
+      :class:`jgranular.Trajectory` with X, U, U_free, Gamma [T, n] and wall_reaction [T, 2].
+
+    >>> import jgranular as jg
+    >>> ex = jg.exact.column(jg.column(4, density=0.5, height=1.0), 1.0, [0.0, 2.0])
+    >>> [round(float(x), 3) for x in ex.X[1]]
+    [0.125, 0.375, 0.625, 0.875]
+    """
+    _check_memory(memory)
+    g = float(g)
+    if not (math.isfinite(g) and g > 0):
+        raise ValueError(f"g must be finite and > 0, got {g}")
+    if scene.walls[0] is None:
+        raise ValueError("the closed form needs a left wall (the floor)")
+    if np.any(np.asarray(scene.U0) != 0):
+        raise ValueError("the closed form needs the column at rest (U0 = 0)")
+    m = np.asarray(scene.m, float)
+    rho = 1.0 if scene.rho_max is None else np.asarray(scene.rho_max, float)
+    w = np.broadcast_to(m / rho, m.shape)
+    left = float(np.asarray(scene.walls[0]))
+    X0 = np.asarray(scene.X0, float)
+    P = left + np.cumsum(w) - 0.5 * w
+    t_land = np.sqrt(np.maximum(2 * (X0 - P) / g, 0.0))
+    t = np.atleast_1d(np.asarray(t, float))
+    tt = t[:, None]
+    landed = tt >= t_land
+    X = np.where(landed, P, X0 - 0.5 * g * tt**2)
+    U_free = -g * tt + 0.0 * X
+    U = np.where(landed, 0.0, U_free)
+    pile = np.where(landed, m, 0.0)
+    above = np.sum(pile, axis=-1, keepdims=True) - np.cumsum(pile, axis=-1)
+    if memory == "none":
+        Gamma = np.zeros_like(X)
+        floor = np.zeros(t.size)
+    else:
+        Gamma = np.where(landed, -g * tt * above, 0.0)
+        floor = -g * t * pile.sum(axis=-1)
+    walls = np.stack([floor, np.zeros_like(floor)], axis=-1)
+    return Trajectory(t=t, X=X, U=U, U_free=U_free, Gamma=Gamma, wall_reaction=walls)

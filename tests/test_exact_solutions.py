@@ -86,7 +86,7 @@ def check_exact(case, n, dt, memory):
     assert all(e <= 1e-10 for e in err.values()), err
     # the exact solution is not trivial here: the blocks move by O(0.1) and Γ is O(0.1)
     assert np.max(np.abs(exact.X - exact.X[0])) > 0.04
-    if case != "none":
+    if case != "none" and memory != "none":
         assert np.min(exact.Gamma) < -0.05
 
 
@@ -102,6 +102,37 @@ def test_paper_blocks_exact(n, dt, memory):
 @pytest.mark.parametrize("case", ["late", "none"])
 def test_contact_after_t_star_and_no_contact_exact(case, memory):
     check_exact(case, 200, 0.05, memory)
+
+
+# memory="none": the velocity is reset at contact, the blocks separate at t* from rest. Exact
+# to round-off when the contact is before t* (t* on the grid) and without contact; a contact
+# after t* (immediate release) is resolved to O(dt) by the step that makes it.
+@pytest.mark.parametrize("case, n, dt", [("paper", 20, 0.01), ("paper", 200, 0.05),
+                                         ("none", 200, 0.05)])
+def test_no_memory_blocks_exact(case, n, dt):
+    check_exact(case, n, dt, "none")
+    _, _, traj, _ = run(case, n, dt, "none")
+    assert np.all(np.asarray(traj.Gamma) == 0)
+
+
+def test_no_memory_late_contact_is_first_order():
+    errs = []
+    for dt in (0.02, 0.01):
+        _, _, traj, exact = run("late", 20, dt, "none", outputs=("X",), t_final=1.5,
+                                save_at=(1.5,))
+        errs.append(np.max(np.abs(np.asarray(traj.X[-1]) - exact.X[-1])))
+    assert errs[1] < 0.7 * errs[0] and errs[0] < 0.05, errs
+
+
+def test_no_memory_releases_at_t_star_and_conserves_momentum():
+    dt = 0.01
+    scene, _, traj, _ = run("paper", 20, dt, "none")
+    t_moving, _ = first_moving_time(traj, after=0.64 + 1e-9)
+    assert 1.0 < t_moving <= 1.0 + dt + 1e-9  # t*, against 2t* (adhesion)
+    assert jg.exact.release_time(ALPHA, 1.0, 0.2048, "none") == 1.0
+    p, p_free = jg.momentum(traj, scene)
+    assert np.max(np.abs(np.asarray(p) - np.asarray(p_free))) <= 1e-12
+    assert np.max(np.abs(np.asarray(p))) <= 1e-12
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from jax.experimental import checkify
 import jgranular as jg
 from jgranular import _memory as mem
 
-MEMORIES = ("adhesion", "lagrangian")
+MEMORIES = ("adhesion", "lagrangian", "none")
 ONE = dict(m=[1.0], X0=[1.0], U0=[0.0])
 
 
