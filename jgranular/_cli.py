@@ -34,6 +34,27 @@ def _floats(text):
         raise argparse.ArgumentTypeError(f"expected numbers like 1,1.5, got {text!r}") from None
 
 
+SCENES = ("two-blocks", "heterogeneous", "column")
+
+
+def _scene(text):
+    if text in SCENES or text.endswith(".npz"):
+        return text
+    raise argparse.ArgumentTypeError(
+        f"expected one of {', '.join(SCENES)} or a FILE.npz of initial data, got {text!r}")
+
+
+def _walls(text):
+    parts = [v.strip() for v in text.split(",")]
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected LEFT,RIGHT (either may be 'none'), got {text!r}")
+    try:
+        return tuple(None if v.lower() == "none" else float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LEFT,RIGHT as numbers or 'none', got {text!r}") from None
+
+
 def build_parser():
     p = _Parser(prog="jgranular", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -45,15 +66,24 @@ def build_parser():
     r.add_argument("--n-hetero", type=int, default=1000, help="particles, heterogeneous scene")
 
     s = sub.add_parser("simulate", help="run one scene and save the trajectory as .npz")
-    s.add_argument("--scene", choices=["two-blocks", "heterogeneous"], default="two-blocks")
-    s.add_argument("--n", type=int, default=None, help="particles (2000 / 1000)")
+    s.add_argument("--scene", type=_scene, default="two-blocks",
+                   help="two-blocks, heterogeneous, column (at rest above a floor, under "
+                        "gravity) or FILE.npz: your own initial data with keys m, X0, U0 and "
+                        "optionally rho_max and walls [2] (-inf / inf: no wall on that side)")
+    s.add_argument("--n", type=int, default=None, help="particles (2000 / 1000 / 100)")
     s.add_argument("--dt", type=float, default=1e-3)
-    s.add_argument("--t-final", type=float, default=None, help="(3.0 / 0.8)")
+    s.add_argument("--t-final", type=float, default=None, help="(3.0 / 0.8 / 2.0 / 3.0)")
     s.add_argument("--save-at", type=_floats, default=None, help="e.g. 1,1.5,2,3")
-    s.add_argument("--memory", choices=["adhesion", "lagrangian"], default="adhesion")
+    s.add_argument("--memory", choices=["adhesion", "lagrangian", "none"], default="adhesion")
+    s.add_argument("--walls", type=_walls, default=None,
+                   help="LEFT,RIGHT wall positions, either may be 'none' (column: 0,none)")
+    s.add_argument("--gravity", type=float, default=None,
+                   help="a uniform force -G instead of the switching force (column: 1.0)")
     s.add_argument("--quadrature", choices=["exact", "left", "midpoint"], default="exact")
     s.add_argument("--alpha", type=float, default=0.5)
     s.add_argument("--t-star", type=float, default=None, help="(1.0 / inf)")
+    s.add_argument("--x-switch", type=float, default=None,
+                   help="the switching force's switch point (0 / 0.5)")
     s.add_argument("--x64", action="store_true", help="run in float64")
     s.add_argument("--out", required=True, help="output FILE.npz")
 

@@ -43,25 +43,53 @@ def reproduce(args):
 def simulate_to_file(args):
     """``jgranular simulate ... --out FILE.npz``: one scene, written by
     :func:`jgranular._io.save_trajectory_npz` (keys t, X, U, U_free, Gamma, m, X0, U0,
-    rho_max)."""
+    rho_max, and walls, wall_reaction for a scene with walls).
+
+    ``--scene`` is a built-in scene or a FILE.npz of initial data read by
+    :func:`jgranular._io.load_scene_npz`; ``--walls`` replaces the scene's walls;
+    ``--gravity G`` replaces the switching force by a uniform −G (the column's default)."""
     if not str(args.out).endswith(".npz"):
         raise UsageError(f"jgranular simulate: --out must name a .npz file, got {args.out!r}")
     if args.x64:
         _enable_x64()
     import jgranular as jg
 
+    from ._io import load_scene_npz
     from ._reproduce import T_STAR
 
-    two = args.scene == "two-blocks"
-    n = args.n if args.n is not None else (2000 if two else 1000)
-    t_final = args.t_final if args.t_final is not None else (3.0 if two else 0.8)
-    t_star = args.t_star if args.t_star is not None else (T_STAR if two else math.inf)
-    scene = jg.two_blocks(n) if two else jg.heterogeneous(n)
-    force = jg.SwitchingForce(args.alpha, t_star, x_switch=0.0 if two else 0.5)
+    kind = args.scene
+    if kind == "two-blocks":
+        scene = jg.two_blocks(args.n if args.n is not None else 2000)
+        defaults = (3.0, T_STAR, 0.0)
+    elif kind == "heterogeneous":
+        scene = jg.heterogeneous(args.n if args.n is not None else 1000)
+        defaults = (0.8, math.inf, 0.5)
+    elif kind == "column":
+        scene = jg.column(args.n if args.n is not None else 100)
+        defaults = (2.0, T_STAR, 0.0)
+    else:
+        if args.n is not None:
+            raise UsageError("jgranular simulate: --n does not apply to --scene FILE.npz "
+                             "(the file sets the particles)")
+        scene = load_scene_npz(kind)
+        defaults = (3.0, T_STAR, 0.0)
+    if args.walls is not None:
+        try:
+            scene = scene.replace(walls=args.walls)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--walls {args.walls}: {e}") from None
+    t_final = args.t_final if args.t_final is not None else defaults[0]
+    gravity = args.gravity if args.gravity is not None else (1.0 if kind == "column" else None)
+    if gravity is not None:
+        force = jg.gravity(gravity)
+    else:
+        t_star = args.t_star if args.t_star is not None else defaults[1]
+        x_switch = args.x_switch if args.x_switch is not None else defaults[2]
+        force = jg.SwitchingForce(args.alpha, t_star, x_switch=x_switch)
     traj = jg.simulate(scene, force, t_final, args.dt, save_at=args.save_at,
                        memory=args.memory, quadrature=args.quadrature)
     save_trajectory_npz(args.out, traj, scene)
-    print(f"wrote {args.out}: {len(traj.t)} frames of {n} particles")
+    print(f"wrote {args.out}: {len(traj.t)} frames of {scene.n} particles")
 
 
 def _parse_particles(text, n):

@@ -14,6 +14,8 @@ m          [n]         masses
 X0         [n]         initial positions
 U0         [n]         initial velocities (optional; else U_free[0] when t[0] = 0, else 0)
 rho_max    [] or [n]   maximal density ρ* (optional; absent means ρ* = 1)
+walls      [2]         left and right wall (optional; −inf / +inf: no wall on that side)
+wall_reaction [T, 2]   Γ at the walls (optional)
 meta_*     any         numeric metadata (e.g. ``meta_alpha``), returned in ``meta``
 ========== =========== ===================================================================
 
@@ -32,11 +34,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["atomic_write", "save_trajectory_npz", "load_trajectory_npz", "TrajectoryFile"]
+__all__ = ["atomic_write", "save_trajectory_npz", "load_trajectory_npz", "load_scene_npz",
+           "TrajectoryFile"]
 
 _FRAMES = ("X", "U", "U_free", "Gamma")
 _REQUIRED = ("t", "X", "m", "X0")
-_OPTIONAL = ("U", "U_free", "Gamma", "U0", "rho_max")
+_OPTIONAL = ("U", "U_free", "Gamma", "U0", "rho_max", "walls", "wall_reaction")
 
 
 def atomic_write(path, write):
@@ -106,7 +109,8 @@ def _validated(arrays, source):
     if X.ndim != 2 or X.shape[0] != t.size or X.shape[1] == 0:
         raise ValueError(f"{source}: 'X' must have shape [T, n] = [{t.size}, n > 0], got {X.shape}")
     n = X.shape[1]
-    expected = {k: (t.size, n) for k in _FRAMES} | {"m": (n,), "X0": (n,), "U0": (n,)}
+    expected = {k: (t.size, n) for k in _FRAMES} | {"m": (n,), "X0": (n,), "U0": (n,),
+                                                   "walls": (2,), "wall_reaction": (t.size, 2)}
     for k, shape in expected.items():
         if k in a and a[k].shape != shape:
             raise ValueError(
@@ -114,7 +118,8 @@ def _validated(arrays, source):
     if "rho_max" in a and a["rho_max"].shape not in ((), (n,)):
         raise ValueError(f"{source}: 'rho_max' must be a scalar or have shape [{n}], "
                          f"got {list(a['rho_max'].shape)}")
-    for k in ("t", "m", "X0", "U0", *_FRAMES):
+    _check_walls(a, source)
+    for k in ("t", "m", "X0", "U0", "wall_reaction", *_FRAMES):
         if k in a and not np.all(np.isfinite(a[k])):
             idx = tuple(int(i) for i in np.unravel_index(int(np.argmax(~np.isfinite(a[k]))),
                                                             a[k].shape))
@@ -128,6 +133,24 @@ def _validated(arrays, source):
     return a, meta
 
 
+def _check_walls(a, source):
+    if "walls" not in a:
+        return
+    w = a["walls"]
+    if w.shape != (2,):
+        raise ValueError(f"{source}: 'walls' must have shape [2] (left, right), "
+                         f"got {list(w.shape)}")
+    if np.isnan(w).any() or w[0] == np.inf or w[1] == -np.inf:
+        raise ValueError(f"{source}: 'walls' must be finite, or -inf (no left wall) / inf "
+                         f"(no right wall), got {w.tolist()}")
+
+
+def _walls_of(a):
+    if "walls" not in a:
+        return None
+    return tuple(None if np.isinf(v) else float(v) for v in a["walls"])
+
+
 def _scene_from(a, source):
     from ._scene import Scene
 
@@ -138,7 +161,52 @@ def _scene_from(a, source):
     else:
         U0 = np.zeros_like(a["X0"])
     try:
-        return Scene(a["m"], a["X0"], U0, a.get("rho_max"))
+        return Scene(a["m"], a["X0"], U0, a.get("rho_max"), walls=_walls_of(a))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+_SCENE_REQUIRED = ("m", "X0", "U0")
+_SCENE_OPTIONAL = ("rho_max", "walls")
+
+
+def load_scene_npz(path):
+    """Read a user's initial data (``jgranular simulate --scene FILE.npz``) as a ``jg.Scene``.
+
+    Keys: m, X0, U0 [n] (required), rho_max ([] or [n]) and walls ([2]: left, right, with
+    −inf / +inf for no wall on that side) optional; real floating point, cast to X0's dtype.
+    Opened with ``allow_pickle=False``. The scene is validated like ``jg.Scene`` (sorted,
+    finite, ρ ≤ ρ*, inside the walls, ...).
+
+    Raises:
+      FileNotFoundError: no such file.
+      ValueError: not an ``.npz`` archive, missing or unknown keys, or a scene that
+        ``jg.Scene`` rejects (the message names the file and the key or the rule).
+    """
+    source = os.fspath(path)
+    with open(source, "rb") as fh:
+        if not fh.read(4).startswith((b"PK\x03\x04", b"PK\x05\x06")):
+            raise ValueError(f"{source}: not an .npz archive of initial data")
+        fh.seek(0)
+        arrays = _read_members(fh, source)
+    keys = set(arrays)
+    missing = [k for k in _SCENE_REQUIRED if k not in keys]
+    unknown = sorted(keys - set(_SCENE_REQUIRED) - set(_SCENE_OPTIONAL))
+    if missing or unknown:
+        raise ValueError(f"{source}: not a scene file (missing keys {missing}, unknown keys "
+                         f"{unknown}; expected {list(_SCENE_REQUIRED)} and optionally "
+                         f"{list(_SCENE_OPTIONAL)})")
+    for k, v in arrays.items():
+        if v.dtype.kind != "f":
+            raise ValueError(
+                f"{source}: '{k}' must be a real floating-point array, got dtype {v.dtype}")
+    dtype = arrays["X0"].dtype
+    a = {k: np.asarray(v, dtype) for k, v in arrays.items()}
+    _check_walls(a, source)
+    from ._scene import Scene
+
+    try:
+        return Scene(a["m"], a["X0"], a["U0"], a.get("rho_max"), walls=_walls_of(a))
     except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: {e}") from None
 
@@ -203,7 +271,7 @@ def load_trajectory_npz(path):
     a, meta = _validated(arrays, source)
     scene = _scene_from(a, source)
     traj = Trajectory(t=a["t"], X=a["X"], U=a.get("U"), U_free=a.get("U_free"),
-                      Gamma=a.get("Gamma"))
+                      Gamma=a.get("Gamma"), wall_reaction=a.get("wall_reaction"))
     return TrajectoryFile(traj, scene, meta)
 
 
@@ -222,7 +290,7 @@ def save_trajectory_npz(path, traj, scene, *, meta=None):
     if getattr(traj, "t", None) is None or getattr(traj, "X", None) is None:
         raise ValueError("traj must have t and X (simulate with 'X' in outputs)")
     arrays = {"t": np.asarray(traj.t), "X": np.asarray(traj.X)}
-    for k in ("U", "U_free", "Gamma"):
+    for k in ("U", "U_free", "Gamma", "wall_reaction"):
         if getattr(traj, k, None) is not None:
             arrays[k] = np.asarray(getattr(traj, k))
     arrays["m"] = np.asarray(scene.m)
@@ -230,6 +298,11 @@ def save_trajectory_npz(path, traj, scene, *, meta=None):
     arrays["U0"] = np.asarray(scene.U0)
     rho = 1.0 if scene.rho_max is None else scene.rho_max
     arrays["rho_max"] = np.asarray(rho, dtype=arrays["X"].dtype)
+    walls = getattr(scene, "walls", (None, None))
+    if any(w is not None for w in walls):
+        arrays["walls"] = np.asarray([-np.inf if walls[0] is None else float(walls[0]),
+                                      np.inf if walls[1] is None else float(walls[1])],
+                                     dtype=arrays["X"].dtype)
     for k, v in (meta or {}).items():
         if not (isinstance(k, str) and k.isidentifier()):
             raise ValueError(f"meta keys must be identifiers, got {k!r}")

@@ -14,6 +14,9 @@ from ._io import atomic_write
 
 TWO_BLOCK_TIMES = (0.64, 1.0, 1.5, 2.0, 3.0)
 HETERO_TIMES = (0.1, 0.5, 0.8)
+WALL_TIMES = (0.5, 1.0, 1.5, 2.5, 3.5)  # one particle at a wall: lands at 0.632, leaves ≥ 1
+COLUMN_TIMES = (0.5, 1.0, 1.5, 2.0)  # jg.column(n_column) under gravity 1: landed by t = 1
+Q0 = 0.1  # the wall particle's initial gap
 ALPHA, T_STAR = 0.5, 1.0
 
 
@@ -22,7 +25,10 @@ def _errors(traj, ex, jumps=()):
     rows = []
     for k, t in enumerate(np.asarray(traj.t)):
         row = {"t": float(t)}
-        for name in ("X", "U", "U_free", "Gamma"):
+        names = ("X", "U", "U_free", "Gamma")
+        if getattr(traj, "wall_reaction", None) is not None:
+            names += ("wall_reaction",)
+        for name in names:
             if name != "X" and name != "U_free" and any(abs(t - j) < 1e-12 for j in jumps):
                 row[name] = None
                 continue
@@ -99,14 +105,42 @@ def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
               "exact congested zone [1/2 − t², 1/2 + t²]")
     _save_png(fig, out / "heterogeneous.png")
 
+    table += _wall_cases(report, dt)
+
     text = json.dumps(report, indent=2)
     atomic_write(out / "errors.json", lambda fh: fh.write(text.encode()))
     say(_format_table(table))
     say("(U, Γ are not compared at t = t1, where they jump; heterogeneous errors are "
         "discretisation errors in 1/N.)")
     say(f"wrote {out}/two_blocks_adhesion.png, two_blocks_lagrangian.png, heterogeneous.png, "
-        "errors.json")
+        "errors.json (with the exact cases at a wall)")
     return report
+
+
+def _wall_cases(report, dt, n_column=100):
+    """The exact cases at a wall (errors only, no figure): one particle under the switching
+    force in every memory model, and a column packing on a floor under gravity."""
+    import jgranular as jg
+
+    table = []
+    scene = jg.Scene([1.0], [0.5 + Q0], [0.0], walls=(0.0, None))
+    force = jg.SwitchingForce(ALPHA, T_STAR, x_switch=0.0)
+    t1 = jg.exact.contact_time(ALPHA, T_STAR, 2 * Q0)
+    for memory in ("adhesion", "lagrangian", "none"):
+        traj = jg.simulate(scene, force, WALL_TIMES[-1], dt, save_at=WALL_TIMES, memory=memory)
+        ex = jg.exact.wall_particle(scene, force, traj.t, memory=memory)
+        rows = _errors(traj, ex, jumps=(t1,))
+        report["cases"][f"wall_particle_{memory}"] = {
+            "q0": Q0, "release_time_exact": jg.exact.release_time(ALPHA, T_STAR, 2 * Q0, memory),
+            "errors": rows}
+        table += [(f"wall particle, {memory}", r) for r in rows]
+    col = jg.column(n_column)
+    traj = jg.simulate(col, jg.gravity(1.0), COLUMN_TIMES[-1], dt, save_at=COLUMN_TIMES)
+    ex = jg.exact.column(col, 1.0, traj.t)
+    rows = _errors(traj, ex)
+    report["cases"]["column_adhesion"] = {"n": n_column, "g": 1.0, "errors": rows}
+    table += [("column on a floor", r) for r in rows]
+    return table
 
 
 def _format_table(table):

@@ -131,3 +131,17 @@ def test_exact_wall_arguments_are_checked():
         jg.exact.column(jg.column(3), -1.0, [1.0])
     with pytest.raises(ValueError, match="floor"):
         jg.exact.column(jg.Scene([1.0], [0.6], [0.0]), 1.0, [1.0])
+
+
+def test_reproduce_reports_the_wall_cases():
+    from jgranular._reproduce import _wall_cases
+
+    report = {"cases": {}}
+    table = _wall_cases(report, 0.01, n_column=20)
+    assert set(report["cases"]) == {"wall_particle_adhesion", "wall_particle_lagrangian",
+                                    "wall_particle_none", "column_adhesion"}
+    for case in report["cases"].values():
+        for row in case["errors"]:
+            assert all(v is None or v <= 1e-10 for k, v in row.items() if k != "t"), row
+            assert "wall_reaction" in row
+    assert len(table) == 3 * 6 + 5  # t = 0 is saved too
