@@ -26,8 +26,10 @@ from ._fit import MemoryComparison as MemoryComparison
 from ._fit import compare_memory as compare_memory
 from ._fit import fit_model as fit_model
 from ._forces import ZeroForce as ZeroForce
+from ._forces import gravity as gravity
 from ._lagrangian import Lagrangian as Lagrangian
 from ._memory import MemoryModel as MemoryModel
+from ._nomemory import NoMemory as NoMemory
 from ._observables import EulerianFields as EulerianFields
 from ._observables import eulerian as eulerian
 from ._observables import momentum as momentum
@@ -37,6 +39,7 @@ from ._observations import Velocities as Velocities
 from ._projection import isotonic_regression as isotonic_regression
 from ._projection import project as project
 from ._scene import Scene as Scene
+from ._scene import column as column
 from ._scene import from_density as from_density
 from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks
