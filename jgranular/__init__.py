@@ -14,6 +14,7 @@ from ._forces import FunctionForce as FunctionForce
 from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
 from ._lagrangian import Lagrangian as Lagrangian
+from ._lubrication import Lubrication as Lubrication
 from ._memory import MemoryModel as MemoryModel
 from ._observables import EulerianFields as EulerianFields
 from ._observables import eulerian as eulerian

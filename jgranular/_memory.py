@@ -90,6 +90,9 @@ class MemoryModel:
     def check(self, dtype, validate):
         """Raise ValueError/TypeError naming the leaf for unusable parameters."""
 
+    def check_scene(self, scene, validate):
+        """Raise ValueError for a scene the model cannot start from (concrete scenes only)."""
+
     def init(self, sys, force, S0, U0, outputs):
         """(state, frame) at t = 0 from the initial S0 and velocities U0."""
         raise NotImplementedError

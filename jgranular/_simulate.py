@@ -116,6 +116,7 @@ def _check_args(scene, force, t_final, dt, save_at, memory, quadrature, outputs,
             checks.scene_values(*arrays, walls=scene.walls)
         elif validate == "checkify":
             checks.scene_values(*arrays, walls=scene.walls, traced=True)
+    model.check_scene(scene, validate)
     return model, t_final, dt, save_at, outputs
 
 

@@ -1,0 +1,271 @@
+"""``memory=jg.Lubrication(epsilon)``: the suspension with singular lubrication (eq.
+``suspension`` of the paper; Lefebvre-Lepot & Maury).
+
+Across every gap q_j (between neighbours, and between an end particle and a wall) acts the
+lubrication force ε q̇_j/q_j. Integrated once in time, with U(0) = U_free(0),
+
+    m_i (U_i − U_free,i) = G_{i+1} − G_i,    G_j = ε ln(q_j / q_j(0)),
+
+where the gaps are numbered j = 0 (left wall), 1 … n−1 (between i = j−1 and j), n (right
+wall); a gap without a wall has G ≡ 0. G, not the gap, is the state: gaps reach 1e-70 and
+below, far below what positions resolve, and q = q(0)·exp(G/ε) > 0 for every finite G, so no
+particle crosses a neighbour or a wall whatever dt and ε.
+
+One step (implicit Euler in G on top of the adhesion model's exact free flight
+Z = S + h U_free + ∫∫f):
+
+    q(0)·exp(G/ε) + h A G = q^n + D (h U_free + ∫∫f),   S^{n+1} = Z − h M⁻¹ Dᵀ G,
+
+with D the gap operator (q = D S + walls) and A = D M⁻¹ Dᵀ tridiagonal. It is the optimality
+condition of the strictly convex Φ(G) = Σ ε q(0) e^{G/ε} − G·q(Z) + (h/2) Gᵀ A G, whose
+Hessian diag(q/ε) + hA is tridiagonal: O(n) per Newton iteration. As ε → 0 it becomes
+G ≤ 0, q ≥ 0, qG = 0 for S^{n+1} = P(Z): the adhesion step (asymptotic preserving).
+
+Newton starts from that limit (one projection: G from its multipliers on closed gaps and
+ε ln(q_P/q(0)) on open ones) and solves, row by row, the exponential form of the equation
+(rows whose right-hand side b = q(Z) − hAG is ≤ 0: closing gaps, where it is linear in G) or
+its logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > 0, where the exponential form would
+overshoot by a factor b/q); both share the root, and the iteration matrix is still
+diag(w) + hA, symmetric and tridiagonal. It stops when the update is below √eps/100 relative
+(the next one would be at round-off) or after ``MAX_NEWTON`` iterations.
+
+Derivatives (both modes, w.r.t. ε, the data and the force) come from the implicit function
+theorem through ``lax.custom_root``: the tangent solves the tridiagonal linearisation
+(extracted from the linearised residual with three probes), never a pass through Newton.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _memory as mem
+from ._checks import is_concrete, leaf_values, scalar_dtype, scalar_leaf, spacing_slack
+from ._forces import _pytree
+
+__all__ = ["Lubrication", "MAX_NEWTON"]
+
+MAX_NEWTON = 64  # Newton iterations per step at most (measured: 1–3 typical, ~20 at contacts)
+GROWTH = 30.0  # a gap grows at most by e^GROWTH in one Newton iteration (overshoot guard)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Lubrication(mem.MemoryModel):
+    """The ε-lubrication memory model: ``memory=jg.Lubrication(epsilon)``.
+
+    ``epsilon`` (> 0, finite) is a pytree leaf: differentiate or vmap over it. Γ is reported
+    at the right edge of each particle: ``Gamma[:, i] = G_{i+1} = ε ln(q/q(0))`` of the gap
+    to its right (the right wall's gap for the last particle, 0 without one), so
+    Σ_{j≤i} m_j (U_j − U_free,j) = Gamma[:, i] − G_left, G_left the left wall's (0 without
+    a wall). As ε → 0 the run converges to ``memory="adhesion"``. A scene with a zero gap
+    (density ρ* somewhere, or a particle touching a wall) is refused: the force is infinite.
+
+    >>> import jgranular as jg
+    >>> scene = jg.two_blocks(20, density=0.99)
+    >>> traj = jg.simulate(scene, jg.SwitchingForce(0.5, 1.0), 1.0, 0.1,
+    ...                    memory=jg.Lubrication(1e-3))
+    >>> traj.X.shape
+    (11, 20)
+    """
+
+    epsilon: jax.Array
+    name = "lubrication"
+
+    def __post_init__(self):
+        eps = scalar_leaf(self.epsilon, "epsilon", allow_inf=False)
+        if is_concrete(eps) and not bool(np.all(np.asarray(eps) > 0)):
+            raise ValueError(f"epsilon must be > 0, got {np.asarray(eps)}")
+        object.__setattr__(self, "epsilon", eps)
+
+    def __repr__(self):
+        return f"Lubrication(epsilon={self.epsilon})"
+
+    def check(self, dtype, validate):
+        scalar_dtype(self.epsilon, "memory.epsilon", dtype)
+        leaf_values([("memory.epsilon", self.epsilon)], validate, finite=("memory.epsilon",))
+
+    def check_scene(self, scene, validate):
+        if validate == "none" or not is_concrete(scene.m, scene.X0, scene.rho_max):
+            return
+        X0 = np.asarray(scene.X0)
+        m = np.asarray(scene.m)
+        r = None if scene.rho_max is None else np.asarray(scene.rho_max)
+        slack, tol = spacing_slack(X0, m, r)
+        if slack.size and slack.min() <= tol:
+            i = int(np.argmin(slack))
+            raise ValueError(
+                f"memory=Lubrication needs a positive initial gap everywhere: particles {i} and "
+                f"{i + 1} are {float(slack[i]):.3g} apart beyond the compressed spacing (density "
+                f"rho_max), where the lubrication force eps*dq/dt/q is infinite; start the scene "
+                f"below rho_max (e.g. two_blocks(..., density=0.99))")
+        sys_ = mem.system(scene)
+        S0 = X0 - np.asarray(sys_.Xt)
+        for side, gap in (("left", S0[0] - float(sys_.lo)), ("right", float(sys_.hi) - S0[-1])):
+            if gap <= tol:
+                raise ValueError(
+                    f"memory=Lubrication needs a positive initial gap to the {side} wall, got "
+                    f"{gap:.3g}: the lubrication force eps*dq/dt/q is infinite there")
+
+    def init(self, sys, force, S0, U0, outputs):
+        q0 = gaps(sys, S0)
+        G = jnp.zeros_like(q0)
+        keep_U, keep_G = mem.wants(outputs)
+        return (S0, G, U0, q0), (S0, U0 if keep_U else None, G if keep_G else None)
+
+    def step(self, sys, state, t0, h, force, quadrature, outputs):
+        S, G, U_free, q0 = state
+        keep_U, keep_G = mem.wants(outputs)
+        eps = jnp.asarray(self.epsilon, S.dtype)
+        dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
+        v = h * U_free + dZ
+        Z = S + v
+        active = jnp.isfinite(q0)
+        log_q0 = jnp.log(jnp.where(active, q0, 1.0))
+        # the free flight of the gaps, from the carried (exact, unresolvable) gaps
+        qZ = jnp.where(active, jnp.exp(log_q0 + G / eps) + diff_op(v), 0.0)
+        moving = h > 0  # padding steps of the driver have h = 0
+        hs = jnp.where(moving, h, 1.0)
+        minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
+        G_start = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
+        G_new = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_start)
+        S_new = Z - hs * minv * diff_adj(G_new)
+        S, G = jnp.where(moving, S_new, S), jnp.where(moving, G_new, G)
+        U_free = U_free + dU
+        return (S, G, U_free, q0), (S, U_free if keep_U else None, G if keep_G else None)
+
+    def observe(self, sys, force, frames, outputs):
+        S, U_free, G = frames
+        # positions cannot resolve gaps below round-off; the carried G keeps them positive.
+        # Report positions in order (a round-off correction): running max, inside the walls
+        S = jnp.clip(lax.cummax(S, axis=S.ndim - 1), sys.lo, sys.hi)
+        U = Gamma = None
+        if G is not None:
+            m = jnp.broadcast_to(sys.m, S.shape[-1:])
+            U = U_free - diff_adj(G) / m
+            Gamma = G[..., 1:]
+        return {"S": S, "U": U, "U_free": U_free, "Gamma": Gamma}
+
+
+_pytree(Lubrication, ("epsilon",))
+
+
+# ------------------------------------------------------------------ gap algebra
+
+def gaps(sys, S):
+    """q [n+1]: gap to the left wall, gaps between neighbours, gap to the right wall
+    (± inf without a wall)."""
+    return jnp.concatenate([S[:1] - sys.lo, jnp.diff(S), sys.hi - S[-1:]])
+
+
+def diff_op(v):
+    """D v [n+1]: the change of the gaps under a displacement v [n]."""
+    return jnp.concatenate([v[:1], jnp.diff(v), -v[-1:]])
+
+
+def diff_adj(G):
+    """Dᵀ G [n]: (Dᵀ G)_i = G_i − G_{i+1}, so that m (U − U_free) = −Dᵀ G."""
+    return G[..., :-1] - G[..., 1:]
+
+
+def _hA(G, minv, active, h):
+    Ga = jnp.where(active, G, 0.0)
+    return jnp.where(active, h * diff_op(minv * diff_adj(Ga)), 0.0)
+
+
+def _hA_bands(minv, active, h):
+    """(lower, diagonal, upper) of h A restricted to the active gaps (identity elsewhere)."""
+    zero = jnp.zeros((1,), minv.dtype)
+    diag = h * (jnp.concatenate([minv, zero]) + jnp.concatenate([zero, minv]))
+    off = -h * minv * (active[:-1] & active[1:])
+    return (jnp.concatenate([zero, off]), jnp.where(active, diag, 1.0),
+            jnp.concatenate([off, zero]))
+
+
+def _residual(G, log_q0, qZ, minv, active, eps, h):
+    """The step's equation q(0) e^{G/ε} + hAG − q(Z) = 0 on active gaps, G = 0 elsewhere."""
+    q = jnp.exp(log_q0 + G / eps)
+    return jnp.where(active, q + _hA(G, minv, active, h) - qZ, G)
+
+
+def _adhesion_start(sys, Z, log_q0, active, eps, h):
+    """G of the ε → 0 limit: the adhesion step P(Z) (walls by clipping), with G from its
+    multipliers on closed gaps and ε ln(q_P/q(0)) on open ones."""
+    P = jnp.clip(mem.project(sys, Z)[0], sys.lo, sys.hi)
+    qP = jnp.where(active, gaps(sys, P), 1.0)
+    m = jnp.broadcast_to(sys.m, Z.shape)
+    C = jnp.concatenate([jnp.zeros((1,), Z.dtype), jnp.cumsum(m * (P - Z))]) / h
+    # G_{k+1} − G_k = m_k (P_k − Z_k)/h; G = 0 at the first open gap right of a left wall
+    free = (qP > 0) | ~active
+    k = jnp.argmax(free.at[0].set(False))
+    G0 = jnp.where(active[0], -C[k], 0.0)
+    G_adh = jnp.minimum(G0 + C, 0.0)
+    lq = jnp.log(jnp.where(qP > 0, qP, 1.0)) - log_q0
+    return jnp.where(active, jnp.where(qP > 0, eps * lq, G_adh), 0.0)
+
+
+def _newton(log_q0, qZ, minv, active, eps, h, G):
+    """Newton on the step's equation, row by row in exponential or logarithmic form."""
+    dl, dA, du = _hA_bands(minv, active, h)
+    tol = 0.01 * float(np.sqrt(np.finfo(qZ.dtype).eps))
+
+    def update(G):
+        lq = log_q0 + G / eps
+        q = jnp.exp(lq)
+        b = qZ - _hA(G, minv, active, h)
+        # log form where the gap's exponential term matters at b (b/ε ≥ h A_jj); below it
+        # the row is linear in G and b is a cancellation: its log would amplify round-off
+        log_row = b > eps * dA
+        lb = jnp.log(jnp.where(log_row, b, 1.0))
+        w = jnp.where(log_row, b, q) / eps
+        r = jnp.where(log_row, b * (lb - lq), b - q)
+        r = jnp.where(active, r, -G)
+        w = jnp.where(active, w, 0.0)
+        return lax.linalg.tridiagonal_solve(dl, dA + w, du, r[:, None])[:, 0]
+
+    def body(carry):
+        G, _, k = carry
+        # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
+        d = jnp.minimum(update(G), GROWTH * eps)
+        # relative to each G_j, down to the round-off of the largest (closed gaps' G are
+        # fixed by cancellations in b = q(Z) − hAG, to round-off of |G|)
+        floor = 64 * np.finfo(G.dtype).eps * jnp.max(jnp.abs(G))
+        err = jnp.max(jnp.abs(d) / (tol * (eps + jnp.abs(G)) + floor))
+        return G + d, err, k + 1
+
+    def cond(carry):
+        _, err, k = carry
+        return (err > 1) & (k < MAX_NEWTON)
+
+    G, _, k = lax.while_loop(cond, body, (G, jnp.asarray(jnp.inf, G.dtype), 0))
+    return G, k
+
+
+def _tridiagonal_of(g, N, dtype):
+    """The bands of a tridiagonal linear map g on R^N, from three probes."""
+    j = jnp.arange(N)
+    Y = jnp.stack([g((j % 3 == k).astype(dtype)) for k in range(3)])
+    d = Y[j % 3, j]
+    du = jnp.where(j < N - 1, Y[(j + 1) % 3, j], 0.0)
+    dl = jnp.where(j > 0, Y[(j - 1) % 3, j], 0.0)
+    return dl, d, du
+
+
+def solve_gaps(log_q0, qZ, minv, active, eps, h, G_start):
+    """G^{n+1} of one step, differentiable by the implicit function theorem."""
+    args = (log_q0, qZ, minv, active, eps, h)
+
+    def f(G):
+        return _residual(G, *args)
+
+    def solve(_, G0):
+        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0)[0]
+
+    def tangent_solve(g, y):
+        dl, d, du = _tridiagonal_of(g, y.shape[0], y.dtype)
+        return lax.linalg.tridiagonal_solve(dl, d, du, y[:, None])[:, 0]
+
+    return lax.custom_root(f, G_start, solve, tangent_solve)
