@@ -145,7 +145,7 @@ class Lubrication(mem.MemoryModel):
         U = Gamma = None
         if G is not None:
             m = jnp.broadcast_to(sys.m, S.shape[-1:])
-            U = U_free - diff_adj(G) / m
+            U = U_free - diff_adj(G) / m[None]
             Gamma = G[..., 1:]
         return {"S": S, "U": U, "U_free": U_free, "Gamma": Gamma}
 
