@@ -50,7 +50,12 @@ def build_parser():
     s.add_argument("--dt", type=float, default=1e-3)
     s.add_argument("--t-final", type=float, default=None, help="(3.0 / 0.8)")
     s.add_argument("--save-at", type=_floats, default=None, help="e.g. 1,1.5,2,3")
-    s.add_argument("--memory", choices=["adhesion", "lagrangian"], default="adhesion")
+    s.add_argument("--memory", choices=["adhesion", "lagrangian", "lubrication"],
+                   default="adhesion")
+    s.add_argument("--epsilon", type=float, default=None,
+                   help="lubrication ε (with --memory lubrication)")
+    s.add_argument("--density", type=float, default=None,
+                   help="two-blocks initial density (1; 0.99 with --memory lubrication)")
     s.add_argument("--quadrature", choices=["exact", "left", "midpoint"], default="exact")
     s.add_argument("--alpha", type=float, default=0.5)
     s.add_argument("--t-star", type=float, default=None, help="(1.0 / inf)")

@@ -56,12 +56,31 @@ def simulate_to_file(args):
     n = args.n if args.n is not None else (2000 if two else 1000)
     t_final = args.t_final if args.t_final is not None else (3.0 if two else 0.8)
     t_star = args.t_star if args.t_star is not None else (T_STAR if two else math.inf)
-    scene = jg.two_blocks(n) if two else jg.heterogeneous(n)
+    memory = _memory_arg(jg, args)
+    density = getattr(args, "density", None)
+    if density is None:
+        density = 0.99 if args.memory == "lubrication" else 1.0
+    scene = jg.two_blocks(n, density=density) if two else jg.heterogeneous(n)
     force = jg.SwitchingForce(args.alpha, t_star, x_switch=0.0 if two else 0.5)
     traj = jg.simulate(scene, force, t_final, args.dt, save_at=args.save_at,
-                       memory=args.memory, quadrature=args.quadrature)
+                       memory=memory, quadrature=args.quadrature)
     save_trajectory_npz(args.out, traj, scene)
     print(f"wrote {args.out}: {len(traj.t)} frames of {n} particles")
+
+
+def _memory_arg(jg, args):
+    """The memory model of ``--memory`` (``--epsilon`` for lubrication)."""
+    eps = getattr(args, "epsilon", None)
+    if args.memory == "lubrication":
+        if eps is None:
+            raise UsageError("jgranular simulate: --memory lubrication needs --epsilon EPS")
+        try:
+            return jg.Lubrication(eps)
+        except ValueError as err:
+            raise UsageError(f"jgranular simulate: --epsilon: {err}") from None
+    if eps is not None:
+        raise UsageError("jgranular simulate: --epsilon only goes with --memory lubrication")
+    return args.memory
 
 
 def _parse_particles(text, n):

@@ -226,6 +226,15 @@ def _newton(log_q0, qZ, minv, active, eps, h, G):
         w = jnp.where(active, w, 0.0)
         return lax.linalg.tridiagonal_solve(dl, dA + w, du, r[:, None])[:, 0]
 
+    def converged(G):
+        # the residual q − b against its terms: relative accuracy tol of every gap that is
+        # resolved, of hAG (the impulse) where the gap is below round-off
+        q = jnp.exp(log_q0 + G / eps)
+        hAG = _hA(G, minv, active, h)
+        res = jnp.abs(q + hAG - qZ)
+        scale = q + jnp.abs(hAG) + jnp.abs(qZ)
+        return jnp.all(~active | (res <= tol * scale))
+
     def body(carry):
         G, _, k = carry
         # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
@@ -237,8 +246,9 @@ def _newton(log_q0, qZ, minv, active, eps, h, G):
         return G + d, err, k + 1
 
     def cond(carry):
-        _, err, k = carry
-        return (err > 1) & (k < MAX_NEWTON)
+        G, err, k = carry
+        # stop after a small update, or before one when the residual is already at tol
+        return (err > 1) & ~converged(G) & (k < MAX_NEWTON)
 
     G, _, k = lax.while_loop(cond, body, (G, jnp.asarray(jnp.inf, G.dtype), 0))
     return G, k

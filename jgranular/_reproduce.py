@@ -82,6 +82,10 @@ def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
                   f"n = {n}, dt = {dt}, dashed: exact")
         _save_png(fig, out / f"two_blocks_{memory}.png")
 
+    report["cases"]["four_models"] = _four_models(jg, out, min(n, 400), dt)
+    say("four models on the two blocks at density 0.99: release "
+        + ", ".join(f"{k} {v:.3g}" for k, v in report["cases"]["four_models"]["release"].items()))
+
     hscene = jg.heterogeneous(n_hetero)
     hforce = jg.SwitchingForce(ALPHA, jnp.inf, x_switch=0.5)
     start = time.perf_counter()
@@ -104,9 +108,63 @@ def reproduce(out="figures", *, n=2000, dt=1e-3, n_hetero=1000, quiet=False):
     say(_format_table(table))
     say("(U, Γ are not compared at t = t1, where they jump; heterogeneous errors are "
         "discretisation errors in 1/N.)")
-    say(f"wrote {out}/two_blocks_adhesion.png, two_blocks_lagrangian.png, heterogeneous.png, "
-        "errors.json")
+    say(f"wrote {out}/two_blocks_adhesion.png, two_blocks_lagrangian.png, four_models.png, "
+        "heterogeneous.png, errors.json")
     return report
+
+
+FOUR_MODEL_EPS = (1e-2, 1e-4, 1e-6, 1e-9)
+
+
+def _four_models(jg, out, n, dt):
+    """The memory models side by side on the two blocks at density 0.99 (the lubrication
+    family needs open gaps): particle paths per model and the central gap against t, with
+    the release times t* (none), 2t* (adhesion), 2t* + sqrt(2t*² − g/α) (lagrangian), and
+    the lubrication family converging to adhesion."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from ._models import MEMORIES
+
+    scene, force = jg.two_blocks(n, density=0.99), jg.SwitchingForce(ALPHA, T_STAR)
+    times = np.linspace(0.0, 4.0, 401)[1:]
+    models = [m for m in ("none", "adhesion", "lagrangian") if m in MEMORIES]
+    models += [jg.Lubrication(e) for e in FOUR_MODEL_EPS]
+    w = np.asarray(scene.m) / 1.0  # ρ* = 1
+    g = jg.exact.block_gap(scene)
+    fig, axes = plt.subplots(1, len(models) - len(FOUR_MODEL_EPS) + 2, figsize=(18, 4.2))
+    release, w1 = {}, {}
+    runs = {}
+    for mm in models:
+        name = mm if isinstance(mm, str) else f"lubrication {mm.epsilon:g}"
+        traj = jg.simulate(scene, force, 4.0, dt, save_at=times, memory=mm, outputs=("X",))
+        X = np.asarray(traj.X)
+        runs[name] = X
+        gap = X[:, n // 2] - X[:, n // 2 - 1] - 0.5 * (w[n // 2] + w[n // 2 - 1])
+        k = int(np.argmin(gap))
+        after = np.nonzero(gap[k:] > 1e-6)[0]
+        release[name] = float(traj.t[k + after[0]]) if after.size else float("inf")
+        axes[-1].plot(traj.t, gap, label=f"{name} (release {release[name]:.3g})")
+        if isinstance(mm, str) or mm.epsilon == FOUR_MODEL_EPS[-2]:
+            ax = axes[len(release) - 1 if isinstance(mm, str) else -2]
+            ax.plot(traj.t, X[:, :: max(1, n // 20)], "k", lw=0.6)
+            ax.set(title=name, xlabel="t", ylabel="X")
+    for name, X in runs.items():
+        w1[name] = float(np.max(np.abs(X - runs["adhesion"]) @ np.asarray(scene.m)))
+    axes[-1].set(xlabel="t", ylabel="central gap", ylim=(0, None),
+                 title="central gap (density 0.99)")
+    axes[-1].legend(fontsize=7)
+    exact = {"none": T_STAR, "adhesion": 2 * T_STAR,
+             "lagrangian": jg.exact.release_time(ALPHA, T_STAR, g, "lagrangian")}
+    for name, t in exact.items():
+        if name in release:
+            axes[-1].axvline(t, color="0.6", ls=":", lw=0.8)
+    fig.suptitle(f"Memory models on two blocks, n = {n}, dt = {dt}; lubrication paths at "
+                 f"ε = {FOUR_MODEL_EPS[-2]:g}")
+    _save_png(fig, out / "four_models.png")
+    return {"n": n, "dt": dt, "density": 0.99, "release": release,
+            "release_exact_density_1": {k: v for k, v in exact.items() if k in release},
+            "w1_to_adhesion": w1}
 
 
 def _format_table(table):
