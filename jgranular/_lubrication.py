@@ -60,8 +60,9 @@ class Lubrication(mem.MemoryModel):
     ``epsilon`` (> 0, finite) is a pytree leaf: differentiate or vmap over it. Γ is reported
     at the right edge of each particle: ``Gamma[:, i] = G_{i+1} = ε ln(q/q(0))`` of the gap
     to its right (the right wall's gap for the last particle, 0 without one), so
-    Σ_{j≤i} m_j (U_j − U_free,j) = Gamma[:, i] − G_left, G_left the left wall's (0 without
-    a wall). As ε → 0 the run converges to ``memory="adhesion"``. A scene with a zero gap
+    Σ_{j≤i} m_j (U_j − U_free,j) = Gamma[:, i] − G_left, and ``wall_reaction`` is
+    (G_left, G_right), the G of the gaps to the walls (0 without a wall): the adhesion
+    model's wall convention, which it tends to as ε → 0 (Maury's γ for one particle). As ε → 0 the run converges to ``memory="adhesion"``. A scene with a zero gap
     (density ρ* somewhere, or a particle touching a wall) is refused: the force is infinite.
 
     >>> import jgranular as jg
@@ -142,12 +143,13 @@ class Lubrication(mem.MemoryModel):
         # positions cannot resolve gaps below round-off; the carried G keeps them positive.
         # Report positions in order (a round-off correction): running max, inside the walls
         S = jnp.clip(lax.cummax(S, axis=S.ndim - 1), sys.lo, sys.hi)
-        U = Gamma = None
+        U = Gamma = walls = None
         if G is not None:
             m = jnp.broadcast_to(sys.m, S.shape[-1:])
             U = U_free - diff_adj(G) / m[None]
             Gamma = G[..., 1:]
-        return {"S": S, "U": U, "U_free": U_free, "Gamma": Gamma}
+            walls = jnp.stack([G[..., 0], G[..., -1]], axis=-1)
+        return {"S": S, "U": U, "U_free": U_free, "Gamma": Gamma, "walls": walls}
 
 
 _pytree(Lubrication, ("epsilon",))

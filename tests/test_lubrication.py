@@ -92,6 +92,26 @@ def test_wall_converges_to_maury_limit():
     assert np.all(np.isfinite(G)) and np.max(G[stuck] / 1e-6) < -700  # q < 1e-300·q0
 
 
+def test_floor_through_scene_walls():
+    """The same particle on a wall of jg.Scene: the gap of Maury's limit, and the wall's G
+    tends to Maury's γ = m u_free while stuck (U, Γ only to O(h))."""
+    scene = jg.Scene([1.0], [0.0], [0.0], walls=(-0.5 - Q0, None))
+    force = jg.SwitchingForce(ALPHA, T_STAR, x_switch=-10.0)
+    traj = jg.simulate(scene, force, 3.0, 1e-3, memory=jg.Lubrication(1e-6))
+    t = np.asarray(traj.t)
+    q = np.asarray(traj.X)[:, 0] - 0.5 - (-0.5 - Q0)  # X − w/2 − wall
+    assert np.max(np.abs(q - maury_gap(t))) < 1e-3
+    stuck = (t > 0.8) & (t < 1.9)
+    gamma = np.asarray(traj.U_free)[stuck, 0]
+    np.testing.assert_allclose(np.asarray(traj.wall_reaction)[stuck, 0], gamma, atol=1e-3)
+    assert np.max(np.abs(np.asarray(traj.U)[stuck])) < 1e-3
+    t_w, q_w, _ = wall_run(1e-6, 1.0, 1e-3, 3.0)  # System built by hand: the same run
+    np.testing.assert_allclose(q[1:], q_w, atol=1e-12)
+    with pytest.raises(ValueError, match="wall"):
+        jg.simulate(jg.Scene([1.0], [0.0], [0.0], walls=(-0.5, None)), force, 1.0, 0.1,
+                    memory=jg.Lubrication(1e-3))
+
+
 @pytest.mark.parametrize("eps", [1.0, 1e-3, 1e-6, 1e-9, 1e-12])
 def test_two_walls_box_no_crossing(eps):
     """Three particles pushed into the right wall of a box: never past it, never crossing."""
