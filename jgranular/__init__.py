@@ -28,6 +28,7 @@ from ._fit import fit_model as fit_model
 from ._forces import ZeroForce as ZeroForce
 from ._forces import gravity as gravity
 from ._lagrangian import Lagrangian as Lagrangian
+from ._lubrication import Lubrication as Lubrication
 from ._memory import MemoryModel as MemoryModel
 from ._nomemory import NoMemory as NoMemory
 from ._observables import EulerianFields as EulerianFields

@@ -74,7 +74,12 @@ def build_parser():
     s.add_argument("--dt", type=float, default=1e-3)
     s.add_argument("--t-final", type=float, default=None, help="(3.0 / 0.8 / 2.0 / 3.0)")
     s.add_argument("--save-at", type=_floats, default=None, help="e.g. 1,1.5,2,3")
-    s.add_argument("--memory", choices=["adhesion", "lagrangian", "none"], default="adhesion")
+    s.add_argument("--memory", choices=["adhesion", "lagrangian", "none", "lubrication"],
+                   default="adhesion")
+    s.add_argument("--epsilon", type=float, default=None,
+                   help="lubrication ε (with --memory lubrication)")
+    s.add_argument("--density", type=float, default=None,
+                   help="two-blocks initial density (1; 0.99 with --memory lubrication)")
     s.add_argument("--walls", type=_walls, default=None,
                    help="LEFT,RIGHT wall positions, either may be 'none' (column: 0,none)")
     s.add_argument("--gravity", type=float, default=None,

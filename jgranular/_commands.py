@@ -64,8 +64,14 @@ def simulate_to_file(args):
     from ._reproduce import T_STAR
 
     kind = args.scene
+    memory = _memory_arg(jg, args)
+    density = getattr(args, "density", None)
+    if density is not None and kind != "two-blocks":
+        raise UsageError("jgranular simulate: --density only goes with --scene two-blocks")
     if kind == "two-blocks":
-        scene = jg.two_blocks(args.n if args.n is not None else 2000)
+        if density is None:
+            density = 0.99 if args.memory == "lubrication" else 1.0
+        scene = jg.two_blocks(args.n if args.n is not None else 2000, density=density)
         defaults = (3.0, T_STAR, 0.0)
     elif kind == "heterogeneous":
         scene = jg.heterogeneous(args.n if args.n is not None else 1000)
@@ -93,9 +99,24 @@ def simulate_to_file(args):
         x_switch = args.x_switch if args.x_switch is not None else defaults[2]
         force = jg.SwitchingForce(args.alpha, t_star, x_switch=x_switch)
     traj = jg.simulate(scene, force, t_final, args.dt, save_at=args.save_at,
-                       memory=args.memory, quadrature=args.quadrature)
+                       memory=memory, quadrature=args.quadrature)
     save_trajectory_npz(args.out, traj, scene)
     print(f"wrote {args.out}: {len(traj.t)} frames of {scene.n} particles")
+
+
+def _memory_arg(jg, args):
+    """The memory model of ``--memory`` (``--epsilon`` for lubrication)."""
+    eps = getattr(args, "epsilon", None)
+    if args.memory == "lubrication":
+        if eps is None:
+            raise UsageError("jgranular simulate: --memory lubrication needs --epsilon EPS")
+        try:
+            return jg.Lubrication(eps)
+        except ValueError as err:
+            raise UsageError(f"jgranular simulate: --epsilon: {err}") from None
+    if eps is not None:
+        raise UsageError("jgranular simulate: --epsilon only goes with --memory lubrication")
+    return args.memory
 
 
 def _parse_particles(text, n):
