@@ -269,14 +269,15 @@ def test_stderr_coverage_function_force(trap_positions):
 
 @pytest.mark.slow
 def test_compare_memory_attributes_unequal_blocks():
-    """Data made by each memory model on unequal blocks are attributed to it (σ = 1e-3)."""
+    """Data made by each memory model on unequal blocks are attributed to it (σ = 1e-3):
+    3/3 with 'none' (no memory)."""
     scene = jg.two_blocks(40, lengths=(1.0, 0.5))
     t = np.linspace(0.2, 4.0, 20)
 
     def model(p):
         return scene, jg.SwitchingForce(p["alpha"], p["t_star"])
 
-    memories = ("adhesion", "lagrangian")
+    memories = ("adhesion", "lagrangian", "none")
     rng = np.random.default_rng(5)
     for truth in memories:
         X = np.asarray(jg.simulate(*model({"alpha": 0.5, "t_star": 1.0}), 4.0, 0.01, save_at=t,
@@ -286,8 +287,8 @@ def test_compare_memory_attributes_unequal_blocks():
                                 memories=memories, positive=True,
                                 method="levenberg-marquardt")
         assert cmp.memories[cmp.best] == truth, cmp.table()
-        other = 1 - cmp.best
-        assert cmp.aic[other] - cmp.aic[cmp.best] > 10, cmp.table()
+        others = [i for i in range(len(memories)) if i != cmp.best]
+        assert np.all(cmp.aic[others] - cmp.aic[cmp.best] > 10), cmp.table()
         fit = cmp.fits[cmp.best]
         assert abs(float(fit.params["alpha"]) - 0.5) < 3 * float(fit.stderr["alpha"]) + 1e-12
         assert "dAIC" in cmp.table()
