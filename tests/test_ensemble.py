@@ -76,9 +76,9 @@ def lockstep_on_cpu(monkeypatch):
 
     traced = []
 
-    def lockstep(y, w, start, with_weights):
+    def lockstep(y, w, start, *args, **kwargs):  # the signature of _pav._batched_auto
         traced.append(y.shape)
-        return _pav._lockstep_rows(y, w, start, with_weights=with_weights)
+        return _pav._lockstep_rows(y, w, start, *args, **kwargs)
 
     def fresh():
         _pav._batched_fn.cache_clear()
