@@ -120,9 +120,12 @@ def main():
         wall.append(row)
         ode_s = "  (fails)" if ode is None else f"{row['err_ode']:10.2e}"
         print(f"{eps:8.0e} {row['err_maury']:10.2e} {ode_s}")
-    small = [r for r in wall if r["eps_over_m"] <= 1e-3]
+    # the rate above the floor that the step at this dt leaves as ε → 0 (10× the last error)
+    floor = wall[-1]["err_maury"]
+    small = [r for r in wall if r["eps_over_m"] <= 1e-2 and r["err_maury"] > 10 * floor]
     wall_rate = rate([r["eps_over_m"] for r in small], [r["err_maury"] for r in small])
-    print(f"rate of the error to Maury's limit for eps/m <= 1e-3: {wall_rate:.2f}")
+    print(f"rate of the error to Maury's limit for 1e-2 >= eps/m (error > 10 x the floor "
+          f"{floor:.2e}): {wall_rate:.2f}")
 
     # 2. two blocks at density 0.99
     n = 60 if args.quick else 200
@@ -180,7 +183,7 @@ def main():
         print(f"{name:>20} {1e6 * med / steps:9.1f} {med / base:11.2f}")
 
     path = write_results("memory_models", args.quick, {
-        "machine": info, "wall": {"rows": wall, "rate_eps_le_1e-3": wall_rate,
+        "machine": info, "wall": {"rows": wall, "rate_above_floor": wall_rate, "floor": floor,
                                   "alpha": ALPHA, "t_star": T_STAR, "q0": Q0, "dt": 1e-3},
         "two_blocks": dict(blocks, n=n, dt=1e-2), "cost": {"n": N, "steps": steps,
                                                            "rows": cost}})

@@ -235,12 +235,14 @@ def _newton(log_q0, qZ, minv, active, eps, h, G):
         hAG = _hA(G, minv, active, h)
         res = jnp.abs(q + hAG - qZ)
         scale = q + jnp.abs(hAG) + jnp.abs(qZ)
-        return jnp.all(~active | (res <= tol * scale))
+        return jnp.all(~active | ((res <= tol * scale) & jnp.isfinite(scale)))
 
     def body(carry):
         G, _, k = carry
         # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
         d = jnp.minimum(update(G), GROWTH * eps)
+        # and never past q = e^600 (an iteration that has not converged stays finite)
+        d = jnp.minimum(d, eps * (600.0 - log_q0) - G)
         # relative to each G_j, down to the round-off of the largest (closed gaps' G are
         # fixed by cancellations in b = q(Z) − hAG, to round-off of |G|)
         floor = 64 * np.finfo(G.dtype).eps * jnp.max(jnp.abs(G))

@@ -128,10 +128,11 @@ plt.tight_layout()
 for eps, em, eo in rows:
     print(f"ε/m = {eps:7.0e}: to Maury {em:.2e}, to Radau " +
           ("(Radau fails)" if eo is None else f"{eo:.2e}"))
-sel = e <= 1e-3
+err = np.array([r[1] for r in rows])
+sel = (e <= 1e-2) & (err > 10 * err[-1])  # above the floor the step leaves at this dt
 if sel.sum() >= 2:
-    slope = np.polyfit(np.log(e[sel]), np.log(np.array([r[1] for r in rows])[sel]), 1)[0]
-    print(f"measured rate for ε/m ≤ 1e-3: {slope:.2f}")
+    slope = np.polyfit(np.log(e[sel]), np.log(err[sel]), 1)[0]
+    print(f"measured rate for ε/m ≤ 1e-2 above the floor {err[-1]:.1e}: {slope:.2f}")
 
 # %% [markdown]
 # Radau follows the ε-system down to ε/m ≈ 1e-2 and fails below (the gap falls under what it
