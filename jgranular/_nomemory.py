@@ -10,7 +10,7 @@ so a contact keeps no record of the free velocity it destroyed. There is a press
 contact impulse m (U^{n+1} − (U^n + ∫f)) of each step, ≥ 0 in compression) but no adhesion
 potential: Γ ≡ 0 (and the wall values are 0). ``U_free = U0 + ∫f`` is still reported.
 On equal blocks under the switching force the blocks separate at t* (adhesion: 2t*);
-``docs/model.md`` and ``shared/reference/MODEL.md`` §8.
+``docs/model.md`` §3.3.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The stepper against the closed forms at a wall (MODEL.md §8), every memory model, float64
+"""The stepper against the closed forms at a wall (docs/model.md §3.4), every memory model, float64
 with exact quadrature:
 
 - one particle at a left wall under the switching force (Maury's gluey particle): contact at
