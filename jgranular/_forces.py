@@ -210,8 +210,8 @@ def gravity(g=1.0):
     rule is exact for a constant), with ``g`` its differentiable leaf ``params``.
 
     >>> import jgranular as jg
-    >>> jg.gravity(9.81)(0.0, jnp.zeros(2)).tolist()
-    [-9.81, -9.81]
+    >>> jg.gravity(2.0)(0.0, jnp.zeros(2)).tolist()
+    [-2.0, -2.0]
     """
     return FunctionForce(_gravity, scalar_leaf(g, "g", allow_inf=False),
                          position_dependent=False)

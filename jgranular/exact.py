@@ -373,8 +373,8 @@ def column(scene, g, t, *, memory="adhesion"):
 
     >>> import jgranular as jg
     >>> ex = jg.exact.column(jg.column(4, density=0.5, height=1.0), 1.0, [0.0, 2.0])
-    >>> [round(float(x), 3) for x in ex.X[1]]
-    [0.125, 0.375, 0.625, 0.875]
+    >>> [round(float(x), 4) for x in ex.X[1]]
+    [0.0625, 0.1875, 0.3125, 0.4375]
     """
     _check_memory(memory)
     g = float(g)
