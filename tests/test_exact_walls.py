@@ -7,7 +7,7 @@ with exact quadrature:
 - a column at density ρ0 < ρ* released at rest above a floor under gravity: the pile grows
   from the floor, particle i landing at t_i = sqrt(2(X0_i − P_i)/g), for any dt.
 
-Measured errors: ≤ 2e-15 (one particle), ≤ 2e-15 (column, n = 50); 1e-10 has a wide margin
+Measured errors: ≤ 4.5e-15 (one particle), ≤ 5.8e-15 (column, n = 50); 1e-10 has a wide margin
 while an O(dt) error (≥ 1e-3 at these steps) fails it.
 """
 
