@@ -203,8 +203,9 @@ def test_momentum_conserved_while_no_wall_is_touched(memory):
     f = jg.SwitchingForce(0.5, 1.0)
     a = jg.simulate(base, f, 3.0, 0.05, memory=memory)
     b = jg.simulate(far, f, 3.0, 0.05, memory=memory)
-    for k in ("X", "U", "Gamma"):
-        np.testing.assert_array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)))
+    for k in ("X", "U", "Gamma"):  # two compiled programs: equal to round-off, not bitwise
+        np.testing.assert_allclose(np.asarray(getattr(a, k)), np.asarray(getattr(b, k)),
+                                   rtol=0, atol=1e-13)
     p, p_free = jg.momentum(b, far)
     np.testing.assert_allclose(np.asarray(p), np.asarray(p_free), atol=1e-13)
     np.testing.assert_array_equal(np.asarray(b.wall_reaction), 0.0)
