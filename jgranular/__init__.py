@@ -15,16 +15,16 @@ True
 """
 
 from . import exact as exact
+from ._adhesion import Adhesion as Adhesion
 from ._ensemble import batch_mesh as batch_mesh
 from ._ensemble import ensemble as ensemble
-from ._adhesion import Adhesion as Adhesion
-from ._forces import Force as Force
-from ._forces import FunctionForce as FunctionForce
-from ._forces import SwitchingForce as SwitchingForce
 from ._fit import FitModelResult as FitModelResult
 from ._fit import MemoryComparison as MemoryComparison
 from ._fit import compare_memory as compare_memory
 from ._fit import fit_model as fit_model
+from ._forces import Force as Force
+from ._forces import FunctionForce as FunctionForce
+from ._forces import SwitchingForce as SwitchingForce
 from ._forces import ZeroForce as ZeroForce
 from ._forces import gravity as gravity
 from ._lagrangian import Lagrangian as Lagrangian
@@ -44,8 +44,8 @@ from ._scene import column as column
 from ._scene import from_density as from_density
 from ._scene import heterogeneous as heterogeneous
 from ._scene import two_blocks as two_blocks
-from ._trajectory import Trajectory as Trajectory
 from ._simulate import simulate as simulate
+from ._trajectory import Trajectory as Trajectory
 from .inverse import FitResult as FitResult
 from .inverse import fit as fit
 from .inverse import loss_landscape as loss_landscape

@@ -80,12 +80,43 @@ def integer(value, name, minimum=1):
     return int(value)
 
 
-def positive_number(value, name):
-    """A finite real number > 0, as a Python float."""
-    v = real_number(value, name)
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {v}")
-    return v
+def positive(value, name, *, integer=False):
+    """A finite number > 0 as a float (an integer-valued one as an int with ``integer=True``).
+
+    >>> positive(3, "n_starts", integer=True), positive(0.5, "dt")
+    (3, 0.5)
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        kind = "an integer" if integer else "a real number"
+        raise TypeError(f"{name} must be {kind}, got {value!r}")
+    if integer and int(value) != value:
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def observation_times(t_obs):
+    """Concrete observation times: finite, ≥ 0, strictly increasing, the last > 0."""
+    t = np.asarray(t_obs, np.float64) if not isinstance(t_obs, jax.core.Tracer) else None
+    if t is None or t.ndim != 1 or t.size == 0:
+        raise ValueError(f"t_obs must be a concrete non-empty 1-D array of times, got {t_obs!r}")
+    if not np.all(np.isfinite(t)) or t[0] < 0 or t[-1] <= 0 or np.any(np.diff(t) <= 0):
+        raise ValueError(f"t_obs must be finite, >= 0, strictly increasing, with a last time "
+                         f"> 0, got {t}")
+    return tuple(float(v) for v in t)
+
+
+def memory(value, name="memory"):
+    """A registered memory name or a memory-model instance (returned as given)."""
+    from ._models import MEMORIES, as_memory
+
+    try:
+        as_memory(value)
+    except ValueError:
+        raise ValueError(f"{name} must be one of {MEMORIES} or a memory model instance, got "
+                         f"{value!r}") from None
+    return value
 
 
 def save_times(save_at, t_final):

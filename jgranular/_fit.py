@@ -41,10 +41,11 @@ import numpy as np
 from jax import lax
 from jax.flatten_util import ravel_pytree
 
+from . import _checks as checks
 from ._forces import QUADRATURES
+from ._models import MEMORIES
 from ._observations import OBSERVATIONS
 from ._scene import Scene
-from ._models import MEMORIES, as_memory
 from ._simulate import simulate
 
 __all__ = ["FitModelResult", "MemoryComparison", "fit_model", "compare_memory", "METHODS"]
@@ -293,52 +294,16 @@ def _stderr(cov):
 # --------------------------------------------------------------------------- validation
 
 
-def _check_choice(value, name, choices):
-    if not isinstance(value, str) or value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-    return value
-
-
-def _check_positive(value, name, *, integer=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        kind = "an integer" if integer else "a real number"
-        raise TypeError(f"{name} must be {kind}, got {value!r}")
-    if integer and int(value) != value:
-        raise TypeError(f"{name} must be an integer, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return int(value) if integer else float(value)
-
-
-def _check_times(t_obs):
-    t = np.asarray(t_obs, np.float64) if not isinstance(t_obs, jax.core.Tracer) else None
-    if t is None or t.ndim != 1 or t.size == 0:
-        raise ValueError(f"t_obs must be a concrete non-empty 1-D array of times, got {t_obs!r}")
-    if not np.all(np.isfinite(t)) or t[0] < 0 or t[-1] <= 0 or np.any(np.diff(t) <= 0):
-        raise ValueError(f"t_obs must be finite, >= 0, strictly increasing, with a last time "
-                         f"> 0, got {t}")
-    return tuple(float(v) for v in t)
-
-
 def _method_key(method):
     """The static solver description; validated."""
     import optax
 
     if isinstance(method, str):
-        return _check_choice(method, "method", METHODS)
+        return checks.choice(method, "method", METHODS)
     if isinstance(method, optax.GradientTransformation) or callable(method):
         return method
     raise TypeError(f"method must be one of {METHODS}, an optax GradientTransformation, or a "
                     f"jaxopt least-squares solver class/factory, got {type(method).__name__}")
-
-
-def _check_memory(memory, name="memory"):
-    try:
-        as_memory(memory)
-    except ValueError:
-        raise ValueError(f"{name} must be one of {MEMORIES} or a memory model instance, got "
-                         f"{memory!r}") from None
-    return memory
 
 
 def _check_observations(observations, n_times):
@@ -409,7 +374,7 @@ def _call_model(model, params0):
         raise TypeError(f"model(params0)[1] must be a jgranular force, got "
                         f"{type(force).__name__}")
     if len(out) == 3:
-        _check_memory(out[2], "model(params0)[2] (the memory)")
+        checks.memory(out[2], "model(params0)[2] (the memory)")
     return out
 
 
@@ -425,10 +390,10 @@ class _Problem(NamedTuple):
 
 def _prepare(model, params0, t_obs, observations, dt, memory, quadrature, positive):
     """Every check on the problem, eager (nothing is compiled); the static spec."""
-    dt = _check_positive(dt, "dt")
-    quadrature = _check_choice(quadrature, "quadrature", QUADRATURES)
-    memory = _check_memory(memory)
-    t_obs = _check_times(t_obs)
+    dt = checks.positive(dt, "dt")
+    quadrature = checks.choice(quadrature, "quadrature", QUADRATURES)
+    memory = checks.memory(memory)
+    t_obs = checks.observation_times(t_obs)
     obs = _check_observations(observations, len(t_obs))
     leaves, treedef, flags = _check_params(params0, positive)
     out = _call_model(model, params0)
@@ -524,16 +489,16 @@ def fit_model(model, params0, t_obs, observations, *, dt=0.01, memory="adhesion"
     {'alpha': 0.5, 't_star': 1.0}
     """
     method = _method_key(method)
-    n_starts = _check_positive(n_starts, "n_starts", integer=True)
-    start_spread = _check_positive(start_spread, "start_spread")
+    n_starts = checks.positive(n_starts, "n_starts", integer=True)
+    start_spread = checks.positive(start_spread, "start_spread")
     if start_spread < 1:
         raise ValueError(f"start_spread must be >= 1, got {start_spread}")
     start_batch = n_starts if start_batch is None else min(
-        _check_positive(start_batch, "start_batch", integer=True), n_starts)
-    xtol = _check_positive(xtol, "xtol")
+        checks.positive(start_batch, "start_batch", integer=True), n_starts)
+    xtol = checks.positive(xtol, "xtol")
     if maxiter is None:
         maxiter = _DEFAULT_MAXITER.get(method, 500) if isinstance(method, str) else 500
-    maxiter = _check_positive(maxiter, "maxiter", integer=True)
+    maxiter = checks.positive(maxiter, "maxiter", integer=True)
     prob = _prepare(model, params0, t_obs, observations, dt, memory, quadrature, positive)
 
     theta0s = _start_points(prob.theta0, prob.log_mask, n_starts, start_spread, seed)
@@ -658,7 +623,7 @@ def compare_memory(model, params0, t_obs, observations, *, memories=MEMORIES, **
     if len(memories) < 1:
         raise ValueError("memories must name at least one memory model")
     for i, mem in enumerate(memories):
-        _check_memory(mem, f"memories[{i}]")
+        checks.memory(mem, f"memories[{i}]")
     out = _call_model(model, params0)
     if len(out) == 3:
         raise ValueError("compare_memory needs a model that returns (scene, force): the memory "

@@ -35,6 +35,7 @@ class System(NamedTuple):
       Xt: the maximally compressed map X̃ [n] (X = S + X̃).
       rho_max: ρ* (None, a scalar or [n]), as in the scene.
       lo, hi: bounds on S from the walls (S_0 ≥ lo, S_{n−1} ≤ hi); −inf / +inf without walls.
+      walled: whether there is a wall at all (static; without one no step pays for clipping).
         A left wall a gives lo = a + w_0/2 − X̃_0, a right wall b gives
         hi = b − w_{n−1}/2 − X̃_{n−1} (w = m/ρ*).
     """
@@ -44,6 +45,7 @@ class System(NamedTuple):
     rho_max: jax.Array | None
     lo: jax.Array
     hi: jax.Array
+    walled: bool = True  # static; False (no wall at all) lets the projection skip clipping
 
 
 def widths(m, rho_max):
@@ -59,7 +61,7 @@ def system(scene):
     w = widths(scene.m, scene.rho_max)
     lo = -inf if left is None else (left + 0.5 * w[0] - Xt[0]).astype(Xt.dtype)
     hi = inf if right is None else (right - 0.5 * w[-1] - Xt[-1]).astype(Xt.dtype)
-    return System(scene.m, Xt, scene.rho_max, lo, hi)
+    return System(scene.m, Xt, scene.rho_max, lo, hi, left is not None or right is not None)
 
 
 class Pools(NamedTuple):
@@ -126,6 +128,9 @@ def project(sys, Z):
     """The projection of Z onto {lo ≤ S non-decreasing ≤ hi}: (S, :class:`Pools`)."""
     S, ids = isotonic_with_pools(Z, sys.m)
     starts = obs.starts_from_ids(ids)
+    if not sys.walled:
+        free = jnp.zeros((), bool)
+        return S, Pools(starts, free, free)
     at_lo, at_hi = S <= sys.lo, S >= sys.hi
     S = jnp.clip(S, sys.lo, sys.hi)
     return S, _wall_pools(starts, at_lo, at_hi)

@@ -197,11 +197,15 @@ def simulate(scene, force, t_final, dt, *, save_at=None, memory="adhesion", quad
     K, T = len(t0), len(save)
     chunk, n_chunks, T_cap, remat = _layout(
         K, T, every_step, checkpoint,
-        key=(jax.tree_util.tree_structure((scene, force, model)), scene.n, str(scene.dtype),
+        key=(jax.tree_util.tree_structure((scene, force, model)), type(model), scene.n,
+             str(scene.dtype),
              quadrature, outputs, bool(progress), every_step, checkpoint is True))
     plan = _plan(save, t0, h, slot, scene.dtype, chunk, n_chunks, T_cap)
+    # the model's class is static too: JAX compares the treedefs of two field-less dataclass
+    # pytrees (Adhesion(), NoMemory()) as equal, and a compiled program must not be shared
     traj = _run(scene, force, model, plan, quadrature=quadrature, outputs=outputs,
-                chunk=chunk, remat=remat, progress=bool(progress), every_step=every_step)
+                chunk=chunk, remat=remat, progress=bool(progress), every_step=every_step,
+                kind=type(model))
     return jax.tree_util.tree_map(lambda a: a[:T], traj)
 
 
@@ -273,9 +277,9 @@ def _plan(save, t0, h, slot, dtype, chunk, n_chunks, T_cap):
 
 
 @partial(jax.jit, static_argnames=("quadrature", "outputs", "chunk", "remat", "progress",
-                                   "every_step"))
+                                   "every_step", "kind"))
 def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progress,
-         every_step):
+         every_step, kind):
     save, t0s, hs, slots, n_active, K = plan
     sys_ = mem.system(scene)
     S0 = scene.X0 - sys_.Xt

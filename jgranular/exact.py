@@ -17,17 +17,13 @@ import math
 
 import numpy as np
 
+from ._checks import choice
 from ._trajectory import Trajectory
 
 __all__ = ["two_blocks", "heterogeneous", "wall_particle", "column", "contact_time",
            "release_time", "block_gap"]
 
 MEMORIES = ("adhesion", "lagrangian", "none")
-
-
-def _check_memory(memory):
-    if memory not in MEMORIES:
-        raise ValueError(f"memory must be one of {MEMORIES}, got {memory!r}")
 
 
 def _free_displacement(alpha, t_star, t):
@@ -106,7 +102,7 @@ def release_time(alpha, t_star, gap, memory="adhesion"):
       >>> jg.exact.release_time(0.5, 1.0, 0.2048, "none")
       1.0
     """
-    _check_memory(memory)
+    choice(memory, "memory", MEMORIES)
     tc = contact_time(alpha, t_star, gap)
     if math.isinf(tc) or math.isinf(t_star):
         return math.inf
@@ -199,7 +195,7 @@ def two_blocks(scene, force, t, *, memory="adhesion"):
       >>> round(float(ex.X[1, 0] - ex.X[0, 0]), 4)  # g/2 − α(3 − 2t*)²/2, after the release
       -0.1476
     """
-    _check_memory(memory)
+    choice(memory, "memory", MEMORIES)
     alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
     _check_closed_form(alpha, t_star)
     left, g, m = _blocks(scene, xs)
@@ -311,7 +307,7 @@ def wall_particle(scene, force, t, *, memory="adhesion"):
     >>> float(ex.X[0, 0]), float(ex.wall_reaction[0, 0])
     (0.5, -0.5)
     """
-    _check_memory(memory)
+    choice(memory, "memory", MEMORIES)
     alpha, t_star, xs = (float(np.asarray(v)) for v in (force.alpha, force.t_star, force.x_switch))
     _check_closed_form(alpha, t_star)
     if np.shape(scene.X0) != (1,) or scene.walls[0] is None:
@@ -376,7 +372,7 @@ def column(scene, g, t, *, memory="adhesion"):
     >>> [round(float(x), 4) for x in ex.X[1]]
     [0.0625, 0.1875, 0.3125, 0.4375]
     """
-    _check_memory(memory)
+    choice(memory, "memory", MEMORIES)
     g = float(g)
     if not (math.isfinite(g) and g > 0):
         raise ValueError(f"g must be finite and > 0, got {g}")

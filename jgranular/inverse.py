@@ -42,15 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _checks as checks
 from . import _fit
-from ._fit import (
-    METHODS,
-    _check_choice,
-    _check_positive,
-    _check_times,
-    _import_jaxopt,
-    _method_key,
-)
+from ._fit import METHODS, _import_jaxopt, _method_key
 from ._forces import QUADRATURES, SwitchingForce
 from ._observations import Positions, Velocities
 from ._scene import Scene
@@ -164,7 +158,7 @@ def _check_particles(particles, n):
 
 def _check_data(scene, t_obs, particles, X_obs, U_obs):
     """Observation times, observed particles and the [T, P] observations (U_obs optional)."""
-    t_obs = _check_times(t_obs)
+    t_obs = checks.observation_times(t_obs)
     particles = _check_particles(particles, scene.n)
     shape = (len(t_obs), scene.n if particles is None else len(particles))
     X_obs = _check_observations(X_obs, "X_obs", shape, scene.dtype)
@@ -192,7 +186,7 @@ def _scene_names(fit_scene):
         return ()
     requested = (fit_scene,) if isinstance(fit_scene, str) else tuple(fit_scene)
     for v in requested:
-        _check_choice(v, "fit_scene entries", tuple(_SCENE_PARAMS))
+        checks.choice(v, "fit_scene entries", tuple(_SCENE_PARAMS))
     return tuple(n for key in _SCENE_PARAMS if key in requested for n in _SCENE_PARAMS[key])
 
 
@@ -204,7 +198,7 @@ def _force_names(fit_force, quadrature):
             "side test, so the loss is piecewise constant in it and its gradient is 0 almost "
             "everywhere; hold it fixed in init_force and compare fits at a few values instead")
     for v in requested:
-        _check_choice(v, "fit_force entries", _FORCE_PARAMS)
+        checks.choice(v, "fit_force entries", _FORCE_PARAMS)
     if "t_star" in requested and quadrature != "exact":
         raise ValueError(
             f"cannot fit t_star with quadrature={quadrature!r}: it tests the switch t <= t* at "
@@ -287,17 +281,17 @@ def fit(scene, init_force, t_obs, X_obs, *, particles=None, U_obs=None, u_weight
     (0.5, 1.0)
     """
     _check_scene_force(scene, init_force)
-    memory = _check_choice(memory, "memory", MEMORIES)
-    quadrature = _check_choice(quadrature, "quadrature", QUADRATURES)
+    memory = checks.choice(memory, "memory", MEMORIES)
+    quadrature = checks.choice(quadrature, "quadrature", QUADRATURES)
     names = _force_names(fit_force, quadrature) + _scene_names(fit_scene)
     if not names:
         raise ValueError("nothing to fit: fit_force and fit_scene are both empty")
-    dt = _check_positive(dt, "dt")
-    u_weight = _check_positive(u_weight, "u_weight")
-    n_starts = _check_positive(n_starts, "n_starts", integer=True)
+    dt = checks.positive(dt, "dt")
+    u_weight = checks.positive(u_weight, "u_weight")
+    n_starts = checks.positive(n_starts, "n_starts", integer=True)
     method = _method_key(method)
     if maxiter is not None:
-        _check_positive(maxiter, "maxiter", integer=True)
+        checks.positive(maxiter, "maxiter", integer=True)
 
     t_obs, particles, X_obs, U_obs = _check_data(scene, t_obs, particles, X_obs, U_obs)
     n_obs = X_obs.size * (2 if U_obs is not None else 1)
@@ -374,10 +368,10 @@ def loss_landscape(scene, force, t_obs, X_obs, alphas, t_stars, *, particles=Non
     ((2, 1), True)
     """
     _check_scene_force(scene, force)
-    memory = _check_choice(memory, "memory", MEMORIES)
-    quadrature = _check_choice(quadrature, "quadrature", QUADRATURES)
-    dt = _check_positive(dt, "dt")
-    u_weight = _check_positive(u_weight, "u_weight")
+    memory = checks.choice(memory, "memory", MEMORIES)
+    quadrature = checks.choice(quadrature, "quadrature", QUADRATURES)
+    dt = checks.positive(dt, "dt")
+    u_weight = checks.positive(u_weight, "u_weight")
     t_obs, particles, X_obs, U_obs = _check_data(scene, t_obs, particles, X_obs, U_obs)
     grids = []
     for name, values in (("alphas", alphas), ("t_stars", t_stars)):

@@ -36,6 +36,7 @@ def _entries(folder):
     return sorted(p.name for p in folder.rglob("*") if p.is_file()) if folder.exists() else []
 
 
+@pytest.mark.slow
 def test_cli_fills_the_cache_and_reuses_it(tmp_path):
     env = _env(tmp_path, XDG_CACHE_HOME=str(tmp_path / "xdg"))
     folder = tmp_path / "xdg" / "jgranular" / "jax"
@@ -47,6 +48,7 @@ def test_cli_fills_the_cache_and_reuses_it(tmp_path):
     assert _entries(folder) == first  # the same programs: all loaded, none written anew
 
 
+@pytest.mark.slow
 def test_opt_out_leaves_no_cache(tmp_path):
     env = _env(tmp_path, JGRANULAR_NO_CACHE="1")
     _run([*SIMULATE, "--out", str(tmp_path / "a.npz")], env, tmp_path)

@@ -9,12 +9,11 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import free_flight_run
 
 import jgranular as jg
 from jgranular import _cli, _commands
 from jgranular._io import atomic_write, load_trajectory_npz, save_trajectory_npz
-
-from helpers import free_flight_run
 
 # ---------------------------------------------------------------- exit codes and stderr
 

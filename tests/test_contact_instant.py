@@ -47,6 +47,7 @@ def limit_at_contact(n, dt, memory):
 
 
 @pytest.mark.parametrize("n, dt, memory", CASES)
+@pytest.mark.slow
 def test_contact_instant_is_bounded_and_right_after_it_is_right(n, dt, memory):
     scene, t1, traj, exact = run(n, dt, memory)
     assert np.isclose(float(traj.t[1]), t1, rtol=0, atol=1e-12)

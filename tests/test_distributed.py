@@ -62,6 +62,7 @@ def _run_two_processes(tmp_path, nproc=2, retry=True):
     return [dict(np.load(o)) for o in outs]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     fn, forces, scenes = case()
     X1, U1 = jg.ensemble(fn, forces, scenes)  # the single-process run (plain vmap)

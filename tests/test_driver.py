@@ -33,6 +33,7 @@ def test_changing_dt_t_final_and_save_at_reuses_the_compiled_program():
 
 @pytest.mark.parametrize("memory", ["adhesion", "lagrangian"])
 @pytest.mark.parametrize("save_at", [None, [0.3, 1.0, 2.05, 3.0]])
+@pytest.mark.slow
 def test_padding_to_another_capacity_changes_no_bit(memory, save_at):
     s = jg.two_blocks(30, lengths=(1.0, 0.6))
     _fresh()

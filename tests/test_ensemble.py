@@ -41,6 +41,7 @@ def test_ensemble_rejects_bad_mesh():
         jg.ensemble(lambda f: f.alpha, _forces(2), mesh="gpu-please")
 
 
+@pytest.mark.slow
 def test_sharded_over_two_cpu_devices_equals_unsharded():
     code = textwrap.dedent(
         """
@@ -92,6 +93,7 @@ def lockstep_on_cpu(monkeypatch):
 
 
 @pytest.mark.parametrize("memory", ["adhesion", "lagrangian"])
+@pytest.mark.slow
 def test_vmapped_simulate_on_the_lockstep_kernel(lockstep_on_cpu, memory):
     scene = jg.heterogeneous(120)
     forces = _forces(3)

@@ -259,6 +259,7 @@ def run_heterogeneous(n, memory):
     return scene, traj, jg.exact.heterogeneous(scene, np.asarray(traj.t))
 
 
+@pytest.mark.slow
 def test_heterogeneous_converges_in_n():
     eX, eG = [], []
     for n in HET_N:

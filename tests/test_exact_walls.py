@@ -47,6 +47,7 @@ def test_wall_release_times():
 
 @pytest.mark.parametrize("memory", MEMORIES)
 @pytest.mark.parametrize("dt", [0.05, 0.02])
+@pytest.mark.slow
 def test_one_particle_at_a_wall_exact(memory, dt):
     # m = 2, ρ* = 4 (w = 0.5), floor at 0.3: the particle's lower edge starts q0 above it
     scene = jg.Scene([2.0], [0.3 + 0.25 + Q0], [0.0], rho_max=4.0, walls=(0.3, None))
@@ -74,6 +75,7 @@ def test_one_particle_at_a_wall_exact(memory, dt):
 
 
 @pytest.mark.parametrize("memory", MEMORIES)
+@pytest.mark.slow
 def test_one_particle_at_a_right_wall_mirrors_the_left(memory):
     left = jg.Scene([1.0], [0.6], [0.0], walls=(0.0, None))
     right = jg.Scene([1.0], [-0.6], [0.0], walls=(None, 0.0))
@@ -92,6 +94,7 @@ def test_one_particle_at_a_right_wall_mirrors_the_left(memory):
 
 @pytest.mark.parametrize("memory", MEMORIES)
 @pytest.mark.parametrize("dt", [0.07, 0.013])
+@pytest.mark.slow
 def test_column_on_a_floor_exact(memory, dt):
     scene = jg.column(50, density=0.5, height=1.0, floor=-0.2, lift=0.3)
     traj = jg.simulate(scene, jg.gravity(1.5), 2.0, dt, memory=memory)
@@ -133,6 +136,7 @@ def test_exact_wall_arguments_are_checked():
         jg.exact.column(jg.Scene([1.0], [0.6], [0.0]), 1.0, [1.0])
 
 
+@pytest.mark.slow
 def test_reproduce_reports_the_wall_cases():
     from jgranular._reproduce import _wall_cases
 

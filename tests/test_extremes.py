@@ -21,8 +21,8 @@ from _reference import ref_pav
 from scipy.optimize import isotonic_regression as scipy_isotonic
 
 import jgranular as jg
-from jgranular._projection import compressed_map, isotonic_with_pools
 from jgranular._checks import spacing_slack
+from jgranular._projection import compressed_map, isotonic_with_pools
 from jgranular._simulate import time_grid
 
 # --------------------------------------------------------------------------------------
@@ -315,6 +315,7 @@ def run_case(case):
 
 
 @pytest.mark.parametrize("case", [c.param() for c in CASES])
+@pytest.mark.slow
 def test_two_block_extremes(case):
     traj, scene, rep, err, scales = run_case(case)
     assert traj.X.dtype == case.dtype and traj.Gamma.dtype == case.dtype
@@ -582,6 +583,7 @@ GRAD_CASES = [c for c in CASES if c.n == 200 and c.dt == 0.01 and c.save_at == S
 
 
 @pytest.mark.parametrize("case", [c.param() for c in GRAD_CASES])
+@pytest.mark.slow
 def test_gradients_are_finite(case):
     # forward mode along a random direction in (α, t*, X0, U0), of X, U, U_free; and reverse
     # mode of a scalar of X. The cases share one compilation.

@@ -216,6 +216,7 @@ def trap_positions():
     return model, t, clean
 
 
+@pytest.mark.slow
 def test_delta_method_and_pytree_layout(trap_positions):
     """The same estimate fitted with k free and with k log-parametrised: the delta-method
     standard errors agree with the plain ones (J_θ = J_φ·φ at the same point)."""

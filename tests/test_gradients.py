@@ -8,15 +8,14 @@ D = αt*² − α(T − 2t*)²/2, so ∂X/∂t* = σ·2α(T − t*) and ∂X/∂
 (±3 and ∓1 at T = 4).
 """
 
+import helpers
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_trees_close, central_difference
 
 import jgranular as jg
-
-import helpers
-from helpers import assert_trees_close, central_difference
 
 EPS64 = np.finfo(np.float64).eps
 ALPHA, T_STAR = 0.5, 1.0
@@ -114,6 +113,7 @@ def contact_pattern(traj, scene):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.slow
 def test_initial_state_gradients_match_central_differences(seed):
     scene = loose_scene(seed)
     rng = np.random.default_rng(100 + seed)
@@ -206,6 +206,7 @@ def test_jit_equals_eager():
 # relative: between sqrt(400) and 400 roundings, 1e-6 … 2.4e-5; measured 7e-6 for X and 2.4e-7
 # for U and Γ. (float64 with these shapes is the compiled scan of test_exact_solutions.)
 @pytest.mark.parametrize("dtype, tol", [(jnp.float32, 5e-5), (jnp.float64, 1e-12)])
+@pytest.mark.slow
 def test_dtypes(dtype, tol):
     scene = jg.two_blocks(20, dtype=dtype)
     force = jg.SwitchingForce(ALPHA, T_STAR)
@@ -230,6 +231,7 @@ def test_dtypes(dtype, tol):
 # --------------------------------------------------------------------------- second order
 
 
+@pytest.mark.slow
 def test_hessian_of_the_projection_forward_over_reverse():
     """S is piecewise linear, so the Hessian of ½|S|² is JᵀJ (J the block-average Jacobian);
     jax.hessian (forward over reverse) and jacfwd∘jacfwd reach it through the derivative rule,
@@ -255,6 +257,7 @@ def test_hessian_of_the_projection_forward_over_reverse():
     np.testing.assert_allclose(jax.jacfwd(g, argnums=1)(y, w), fd, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_second_derivative_of_a_simulation_in_alpha():
     scene = jg.two_blocks(20)
 

@@ -6,6 +6,7 @@ position- and time-dependent FunctionForce). Contacts are detected here from the
 alone, independently of the library's pools.
 """
 
+import helpers
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,7 +16,6 @@ from scipy.optimize import isotonic_regression as scipy_isotonic
 
 import jgranular as jg
 from jgranular._observables import relative_density_excess
-import helpers
 
 N = 24  # one size, one time grid: each (force kind, memory) compiles once
 T_FINAL, DT = 1.5, 0.05
@@ -101,6 +101,7 @@ def check_invariants(scene, traj, memory):
 @pytest.mark.parametrize("kind", ["switching", "function"])
 @HYP
 @given(seed=st.integers(0, 2**31 - 1), p_congested=st.sampled_from([0.0, 0.5, 0.9]))
+@pytest.mark.slow
 def test_invariants_random_scenes(kind, memory, seed, p_congested):
     scene = random_scene(seed, p_congested)
     force = random_force(kind, seed, scene)

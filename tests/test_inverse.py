@@ -56,6 +56,7 @@ def _check_recovery(res, *, rel=0.01, n_se=3.0):
     assert res.converged and res.n_iter <= 50
 
 
+@pytest.mark.slow
 def test_recovery_all_particles(scene, clean):
     noise = SIGMA * np.random.default_rng(1).standard_normal(clean.shape)
     res = _fit(scene, clean + noise)
@@ -95,6 +96,7 @@ def test_stderr_calibration(scene, clean):
 
 
 @pytest.mark.parametrize("method", ["gauss-newton", "lbfgs"])
+@pytest.mark.slow
 def test_methods_agree(scene, clean, method):
     X = clean + SIGMA * np.random.default_rng(3).standard_normal(clean.shape)
     ref = _fit(scene, X)
@@ -124,6 +126,7 @@ def test_method_objects(scene, clean):
         np.testing.assert_allclose(float(res.force.alpha), float(ref.force.alpha), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_multistart_from_a_bad_guess(scene, clean):
     X = clean + SIGMA * np.random.default_rng(4).standard_normal(clean.shape)
     # 2t* = 6 > t_obs[-1]: the release is not observed, ∂X/∂t* = 0, t* cannot move
@@ -152,6 +155,7 @@ def test_multistart_vmap_equals_sequential():
     assert a.converged and b.converged
 
 
+@pytest.mark.slow
 def test_joint_gap_fit():
     true_scene, scene = jg.two_blocks(N, gap=0.25), jg.two_blocks(N, gap=0.2048)
     # (seed 5 puts t* 3.4 standard errors off: a 0.06% draw, calibration is fine over 60 seeds)
@@ -222,6 +226,7 @@ def test_validation_of_positional_arguments(scene, clean):
         jg.fit(scene, jg.SwitchingForce(0.3, np.inf), T_OBS, clean)
 
 
+@pytest.mark.slow
 def test_loss_landscape(scene, clean):
     alphas, t_stars = np.array([0.3, 0.5, 0.7]), np.array([0.7, 1.0, 1.3, 1.6])
     L = jg.loss_landscape(scene, jg.SwitchingForce(*TRUTH), T_OBS, clean, alphas, t_stars)

@@ -9,11 +9,10 @@ import zipfile
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import free_flight_run
 
 import jgranular as jg
 from jgranular._io import TrajectoryFile, atomic_write, load_trajectory_npz, save_trajectory_npz
-
-from helpers import free_flight_run
 
 
 @pytest.fixture(scope="module")

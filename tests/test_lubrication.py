@@ -113,6 +113,7 @@ def test_floor_through_scene_walls():
 
 
 @pytest.mark.parametrize("eps", [1.0, 1e-3, 1e-6, 1e-9, 1e-12])
+@pytest.mark.slow
 def test_two_walls_box_no_crossing(eps):
     """Three particles pushed into the right wall of a box: never past it, never crossing."""
     m = jnp.full(3, 0.1)

@@ -281,6 +281,7 @@ def test_nested_vmap():
 
 
 @pytest.mark.parametrize("method", ["serial", "lockstep"])
+@pytest.mark.slow
 def test_batched_methods(method):
     y = np.concatenate([YB, np.sort(YB, axis=1), np.full((1, N), 1.0)])
     w = np.concatenate([WB, WB, np.ones((1, N))])
@@ -426,6 +427,7 @@ def _fill_buffers(txt):
 
 
 @pytest.mark.parametrize("barriers", [False, True])
+@pytest.mark.slow
 def test_with_weights_is_the_pool_weight(barriers):
     rng = np.random.default_rng(11)
     n, B = 300, 4
@@ -514,6 +516,7 @@ SKIP_CASES = {  # name: (n, congested blocks, kept-chunk fraction range: which b
 
 @pytest.mark.parametrize("case", list(SKIP_CASES))
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.slow
 def test_skip_path_matches_scipy_on_step_like_data(case, dtype):
     n, blocks, (lo, hi) = SKIP_CASES[case]
     y, w = _step_like(n, blocks, np.random.default_rng(len(case)), dtype)
@@ -582,6 +585,7 @@ def test_skip_path_under_scan_and_vmap():
         np.testing.assert_array_equal(bid[r], ref_pav(Y[r], w)[1])
 
 
+@pytest.mark.slow
 def test_accurate_mode_serial_and_lockstep():
     # one pool of 1e5 float32 elements (a plain running sum is off by ~1e-3 relative here),
     # and rows of random data: the accurate serial fill and the lockstep re-sum agree with
@@ -611,6 +615,7 @@ def test_accurate_mode_serial_and_lockstep():
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU codegen property")
+@pytest.mark.slow
 def test_skip_path_kernels_stay_one_loop_nest_each():
     # the compacted kernel has a dynamic length; its loops must still compile to single
     # kernels (xla_cpu_small_call), in every branch, in float64 and float32

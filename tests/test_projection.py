@@ -136,6 +136,7 @@ def test_float32_in_float32_out():
 
 
 @pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16])
+@pytest.mark.slow
 def test_narrow_floats_in_and_out(dtype):
     # computed in float32 (kernel and correction), returned in the input's dtype; the
     # derivative rule and the projection too

@@ -7,10 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_trees_close
 
 import jgranular as jg
 from jgranular._simulate import time_grid
-from helpers import assert_trees_close
 
 SCENE = jg.two_blocks(40)
 FORCE = jg.SwitchingForce(0.5, 1.0)
@@ -23,6 +23,7 @@ def _loss(force, **kw):
 
 
 @pytest.mark.parametrize("checkpoint", [True, 7])
+@pytest.mark.slow
 def test_checkpoint_same_forward_and_gradient(checkpoint):
     g0 = jax.grad(_loss)(FORCE)
     g1 = jax.grad(lambda f: _loss(f, checkpoint=checkpoint))(FORCE)
@@ -56,6 +57,7 @@ def test_outputs_subset_matches_full_run():
     np.testing.assert_array_equal(only_x.X, full.X)
 
 
+@pytest.mark.slow
 def test_direct_lagrangian_equals_stepping():
     """A force blind to positions: the lagrangian model projects only the saved frames; the
     same force declared position-dependent is stepped. Same scheme, same numbers."""
@@ -99,6 +101,7 @@ def _plan_by_interval(save, dt):
     (1.0, 1e-5, None, 100_000), (100.0, 1e-3, None, 100_000),
     (3.0, 0.01, (0.64, 1.0, 1.5, 2.0, 3.0), 300), (2.0, 0.5, (0.0, 0.1, 0.1001, 2.0), 6),
     (1.0, 2.0, (0.25, 1.0), 2), (3.0, 2.0 ** -7, (1.0 / 3.0, 2.0, 3.0), 385)])
+@pytest.mark.slow
 def test_time_grid(t_final, dt, save_at, K):
     save, starts, sizes, slots = time_grid(t_final, dt, None if save_at is None
                                            else np.asarray(save_at))

@@ -170,6 +170,7 @@ def _inside(traj, scene, tol=1e-12):
 
 
 @pytest.mark.parametrize("memory", MEMORIES)
+@pytest.mark.slow
 def test_box_invariants(memory):
     scene = _box()
     f = jg.SwitchingForce(2.0, 0.6, x_switch=0.5)
@@ -196,6 +197,7 @@ def test_box_invariants(memory):
 
 
 @pytest.mark.parametrize("memory", MEMORIES)
+@pytest.mark.slow
 def test_momentum_conserved_while_no_wall_is_touched(memory):
     # walls far away: the same run as without walls, and momentum to round-off
     base = jg.two_blocks(40)
@@ -222,6 +224,7 @@ def _floor_final(left, X0, memory, dt=0.05):
 
 
 @pytest.mark.parametrize("memory", MEMORIES)
+@pytest.mark.slow
 def test_gradients_through_walls_match_finite_differences(memory):
     X0 = jnp.array([0.35, 0.6, 0.85, 1.3])
     left = 0.1
@@ -239,6 +242,7 @@ def test_gradients_through_walls_match_finite_differences(memory):
 
 
 @pytest.mark.parametrize("memory", MEMORIES)
+@pytest.mark.slow
 def test_vmap_over_walled_scenes(memory):
     lefts = jnp.array([0.0, 0.05, 0.1])
     X0 = jnp.array([0.35, 0.6, 0.85, 1.3])
