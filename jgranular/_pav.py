@@ -118,16 +118,19 @@ def _wr(a, i, v):
 # ---------------------------------------------------------------------------
 
 
-def _serial_build(y, w, start, row_len=None, length=None):
+def _serial_build(y, w, start, row_len=None, length=None, jump=None):
     """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
 
     ``start`` is None or a bool array of the same length (True: the element
     starts a new segment).  ``row_len`` (static int) adds a barrier at every
     multiple of it (concatenated rows).  ``length`` (traced int32, >= 1):
     only the first ``length`` elements are regressed (the rest of the buffers
-    is left as garbage).  Returns the two buffers in the layout described in
-    the module docstring, with every final block but the last recorded, and
-    the first index, mean and weight of the last block.
+    is left as garbage).  ``jump`` (int32 [n], without barriers): the element at
+    i is a *unit* that stands for the slots i .. i + jump[i] − 1 (its y and w are
+    their mean and total weight; the other slots are never read), so the loop
+    takes one iteration per unit.  Returns the two buffers in the layout
+    described in the module docstring, with every final block but the last
+    recorded, and the first index, mean and weight of the last block.
     """
     n = y.shape[0]
     dt = y.dtype
@@ -193,12 +196,12 @@ def _serial_build(y, w, start, row_len=None, length=None):
         f = jnp.where(absorb, f, i)
         # After a push, mean(top) < y_i, so merges only follow absorbs.
         f, S, W, St, Wt, ft, sol, bid = merge_loop(floor, (f, S, W, St, Wt, ft, sol, bid))
-        return i + 1, f, floor, S, W, St, Wt, ft, sol, bid
+        return i + (1 if jump is None else _rd(jump, i)), f, floor, S, W, St, Wt, ft, sol, bid
 
     zero = jnp.zeros((), dt)
     i0 = _I32(0)
     w0 = w[0]
-    carry = (_I32(1), i0, i0, w0 * y[0], w0, zero, zero, i0,
+    carry = (_I32(1) if jump is None else jump[0], i0, i0, w0 * y[0], w0, zero, zero, i0,
              jnp.zeros(n, dt), jnp.zeros(n, _I32))
     carry = lax.while_loop(lambda c: c[0] < n_i, outer_body, carry)
     _, f, _, S, W, _, _, _, sol, bid = carry
@@ -213,7 +216,7 @@ def _kahan(s, c, x):
     return t, (t - s) - v
 
 
-def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None):
+def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, head=None):
     """Walk the recorded blocks right to left; write means and block ids (and pool weights).
 
     ``f, m, W``: first index, mean and weight of the last block (not recorded
@@ -231,9 +234,18 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None):
     k·eps of the data's magnitude for a pool of k elements; the residuals are
     as small as the spread inside the pool and their compensated sum is off by
     a few eps of it.  ``length``: only the first ``length`` elements are filled.
+    ``head`` (int32 [n], the build's ``jump`` seen from the right): ``head[i]`` is
+    the first slot of the unit that slot i belongs to; only unit heads are read
+    and written (the caller broadcasts a unit's values over its slots).
     """
     n = sol.shape[0]
     accurate = y is not None
+
+    def first(e):  # the slot the walk over a block ending at e starts at
+        return e if head is None else _rd(head, e)
+
+    def prev(i, f):  # the next slot to the left inside the block [f, .], or f - 1
+        return i - 1 if head is None else jnp.where(i > f, _rd(head, i - 1), f - 1)
 
     def block_body(c):
         e, f, m, W, j, sol, bid, wsum = c
@@ -243,10 +255,11 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None):
                 wi = _rd(w, i)
                 sw, cw = _kahan(sw, cw, wi)
                 sr, cr = _kahan(sr, cr, wi * (_rd(y, i) - m))
-                return i - 1, sw, cw, sr, cr
+                return prev(i, f), sw, cw, sr, cr
 
             z = jnp.zeros((), sol.dtype)
-            _, sw, _, sr, _ = lax.while_loop(lambda c: c[0] >= f, acc_body, (e, z, z, z, z))
+            _, sw, _, sr, _ = lax.while_loop(lambda c: c[0] >= f, acc_body,
+                                             (first(e), z, z, z, z))
             m = m + sr / sw
             W = sw
 
@@ -254,10 +267,10 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None):
             i, sol, bid, wsum = c
             if with_weights:
                 wsum = _wr(wsum, i, W)
-            return i - 1, _wr(sol, i, m), _wr(bid, i, j), wsum
+            return prev(i, f), _wr(sol, i, m), _wr(bid, i, j), wsum
 
         e, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= f, fill_body,
-                                           (e, sol, bid, wsum))
+                                           (first(e), sol, bid, wsum))
         # e = f - 1 ends the next block.  Its record is read from the buffers
         # the fill loop returned (positions < f, not written yet): reading the
         # buffers from before the in-place fill would make XLA copy them.
@@ -286,93 +299,161 @@ def _serial_flat(y, w, start, row_len=None, with_weights=False, accurate=False):
     return _serial_fill(sol, bid, w, f, m, W, with_weights, y if accurate else None)
 
 
-# Below this length the plain kernel runs (static choice, by shape); above it, a chunk is
-# _CHUNK elements (see ``_serial_skip``).  benchmarks/bench_projection.py times both paths.
-_SKIP_MIN = 4096
+# Chunks of _CHUNK elements (``_serial_skip``): from _UNITS_MIN elements the descending
+# chunks enter the kernel as units, from _SKIP_MIN the clean chunks are also left out of it
+# (static choices, by shape; benchmarks/bench_projection.py times the paths).
 _CHUNK = 32
-# Capacities of the compacted kernel, as fractions of the chunks (static buffer sizes, one
-# branch each); more kept chunks than the largest run the plain kernel on the whole data.
-_SKIP_TIERS = (1 / 8, 1 / 2)
+_UNITS_MIN = 512
+_SKIP_MIN = 4096
+# The compacted kernel's buffer holds a fraction of the chunks (static sizes, one branch
+# each); more than half of the chunks regressed element by element run the plain kernel.
+_SKIP_SMALL = 1 / 4
+_SKIP_PLAIN = 1 / 2
 
 
-def _serial_skip(y, w, with_weights, accurate):
-    """``_serial_single`` without barriers, the serial kernel run only on the chunks of the
-    data that are not already in place.
-
-    The data are cut into chunks of ``_CHUNK`` elements.  A chunk is *clean* when it is
-    strictly increasing, its first element is above every element before it and its last
-    element below every element after it (chunk maxima and minima, and a cumulative
-    max / min over the chunks).  Every element of a clean chunk is then its own pool: the
-    pools left and right of it have means below and above it, so PAV never merges across
-    it, and removing it leaves the pools of the others unchanged (their optimality
-    conditions do not involve it).  Ties are never clean (PAV pools them).  The other
-    chunks are gathered, in order, into a buffer of a few static capacities
-    (``_SKIP_TIERS``, a ``lax.switch``) that the serial kernel regresses up to its dynamic
-    length, and scattered back over the clean values; more kept chunks than the largest
-    capacity run the plain kernel.  A step's data are the previous, sorted state plus a
-    small displacement: the pools that are not singletons are congested blocks, a few
-    long runs of chunks, so most chunks are clean and the cost is a few vectorised passes
-    (``benchmarks/bench_projection.py``: heterogeneous step data, N = 1e5).
-    """
+def _chunks(y, w):
+    """The data as [r, _CHUNK] rows (edge padded, padding of weight 1) and each chunk's
+    classification: (Y, Wp, pad, inc, desc) with inc strictly increasing and desc
+    non-increasing (never the padded chunk: its padding would count in a unit)."""
     n = y.shape[0]
     c = _CHUNK
     r = -(-n // c)
     pad = r * c - n
     # edge padding: the repeated last value is a tie, so a padded chunk is never clean
     Y = jnp.pad(y, (0, pad), mode="edge").reshape(r, c)
-    inc = jnp.all(Y[:, 1:] > Y[:, :-1], axis=1)
-    hi, lo = jnp.max(Y, axis=1), jnp.min(Y, axis=1)
+    Wp = jnp.pad(w, (0, pad), constant_values=1).reshape(r, c)
+    rises = jnp.sum(Y[:, 1:] > Y[:, :-1], axis=1, dtype=_I32)
+    desc = rises == 0
+    if pad:
+        desc = desc & (jnp.arange(r) < r - 1)
+    return Y, Wp, pad, rises == c - 1, desc
+
+
+def _kernel_rows(Yk, Wk, unit, length, with_weights, accurate):
+    """The serial kernel on rows [cap, _CHUNK] of chunks in order, up to ``length``
+    elements, the rows flagged ``unit`` [cap] as one unit each (their mean and weight).
+
+    Returns (solution, block ids from 0, [pool weights]) as [cap, _CHUNK] arrays, a unit's
+    values spread over its row.
+    """
+    cap, c = Yk.shape
+    col = jnp.arange(c, dtype=_I32)
+    unit = unit[:, None]
+    head0 = unit & (col[None, :] == 0)
+    # a unit: the chunk's total weight and its mean about its first element (round-off
+    # relative to the spread in the chunk)
+    wsum_k = jnp.sum(Wk, axis=1, keepdims=True)
+    mean_k = Yk[:, :1] + jnp.sum(Wk * (Yk - Yk[:, :1]), axis=1, keepdims=True) / wsum_k
+    yc = jnp.where(head0, mean_k, Yk).reshape(-1)
+    wc = jnp.where(head0, wsum_k, Wk).reshape(-1)
+    slot = jnp.arange(cap * c, dtype=_I32).reshape(cap, c)
+    jump = jnp.where(head0, c, 1).reshape(-1)
+    head = jnp.where(unit, slot[:, :1], slot).reshape(-1)
+    # length 1 when nothing is kept: the build then does nothing, the fill writes nothing
+    sol, bid, f, m, W = _serial_build(yc, wc, None, length=jnp.maximum(length, 1), jump=jump)
+    sol, bid, *wsum = _serial_fill(sol, bid, wc, f, m, W, with_weights,
+                                   yc if accurate else None, length=length, head=head)
+
+    def spread(a):  # a unit's values (at its head) over its chunk
+        a = a.reshape(cap, c)
+        return jnp.where(unit, a[:, :1], a)
+
+    return (spread(sol), spread(bid - bid[0]), *(spread(v) for v in wsum))
+
+
+def _serial_units(y, w, with_weights, accurate):
+    """``_serial_single`` without barriers, the descending chunks as units (see
+    ``_serial_skip``), every other chunk element by element: for sizes where the vectorised
+    passes that find the clean chunks cost more than the elements they would save."""
+    n = y.shape[0]
+    Y, Wp, _, _, desc = _chunks(y, w)
+    out = _kernel_rows(Y, Wp, desc, jnp.asarray(n, _I32), with_weights, accurate)
+    return tuple(a.reshape(-1)[:n] for a in out)
+
+
+def _serial_skip(y, w, with_weights, accurate):
+    """``_serial_single`` without barriers, the serial kernel run only on what the data
+    leave undecided, one iteration per chunk where a chunk must be one pool.
+
+    The data are cut into chunks of ``_CHUNK`` elements, and each chunk is classified by
+    vectorised tests:
+
+    - *descending* (non-increasing, ``y[i+1] <= y[i]`` throughout): the chunk lies inside
+      one pool.  A pool boundary between i and i + 1 needs ``y[i+1] > y[i]`` (the last
+      element of a pool is at most its mean, the first of the next at least its own, and
+      the means increase), so the chunk enters the kernel as one *unit*: its mean and
+      total weight, one iteration instead of ``_CHUNK``.
+    - *clean*: strictly increasing, its first element above every element before it and
+      its last below every element after it (chunk maxima and minima, and a cumulative
+      max / min over the chunks).  A pool's mean lies between its elements, so no pool can
+      reach into a clean chunk: each of its elements is its own pool, and leaving them out
+      changes no other pool (their optimality conditions do not involve it).  Ties are
+      never clean (PAV pools them).
+    - otherwise the chunk enters the kernel element by element.
+
+    The chunks that are not clean are gathered, in order, into a buffer of one of two
+    static capacities (a ``lax.switch``) that the serial kernel regresses up to its dynamic
+    length, and scattered back over the clean values; more than ``_SKIP_PLAIN`` of the
+    chunks to regress element by element run the plain kernel on the whole data.  A step's
+    data are the previous, sorted state plus a small displacement: free particles are
+    clean chunks, a congested block that is compressed is a run of descending chunks, so the
+    cost is a few vectorised passes plus the kernel over the edges of the congested blocks
+    (``benchmarks/bench_projection.py``: the stepper's data).  Same pools as the plain
+    kernel; clean elements come back exactly, the others to round-off.
+    """
+    n = y.shape[0]
+    c = _CHUNK
+    Y, Wp, pad, inc, desc = _chunks(y, w)
+    r = Y.shape[0]
+    chunk = jnp.arange(r, dtype=_I32)
     inf = jnp.full((1,), jnp.inf, y.dtype)
-    left = jnp.concatenate([-inf, lax.cummax(hi)[:-1]])  # max of the chunks before
-    right = jnp.concatenate([lax.cummin(lo, reverse=True)[1:], inf])  # min of those after
+    left = jnp.concatenate([-inf, lax.cummax(jnp.max(Y, axis=1))[:-1]])  # max before
+    right = jnp.concatenate([lax.cummin(jnp.min(Y, axis=1), reverse=True)[1:], inf])
     kept = ~(inc & (left < Y[:, 0]) & (Y[:, -1] < right))
     kc = jnp.cumsum(kept, dtype=_I32) - kept  # kept chunks before each chunk
     nk = kc[-1] + kept[-1]
+    n_elem = jnp.sum(kept & ~desc, dtype=_I32)  # kept chunks regressed element by element
     length = nk * c - pad * kept[-1]  # the padded last chunk, if kept, is the last one
-    chunk = jnp.arange(r, dtype=_I32)
+    col = jnp.arange(c, dtype=_I32)
 
     def compacted(cap):
         def run(_):
             # kept chunk indices in order; r (dropped by the scatters) past the last
             rows = jnp.full(cap, r, _I32).at[jnp.where(kept, kc, cap)].set(
                 chunk, mode="drop", unique_indices=True)
-            yc = Y.at[rows].get(mode="clip").reshape(-1)
-            wc = jnp.pad(w, (0, pad), constant_values=1).reshape(r, c).at[rows].get(
-                mode="clip").reshape(-1)
-            # length 1 when nothing is kept: the build then does nothing, the fill writes
-            # nothing, and every element keeps its own value
-            sol, bid, f, m, W = _serial_build(yc, wc, None, length=jnp.maximum(length, 1))
-            sol, bid, *wsum = _serial_fill(sol, bid, wc, f, m, W, with_weights,
-                                           yc if accurate else None, length=length)
-            cbid = (bid - bid[0]).reshape(cap, c)
+            sol, cbid, *wsum = _kernel_rows(
+                Y.at[rows].get(mode="clip"), Wp.at[rows].get(mode="clip"),
+                desc.at[rows].get(mode="fill", fill_value=False), length, with_weights,
+                accurate)
             # pool ids: (clean elements before, each its own pool) + (kept pools before);
             # a clean chunk starts one after the last kept pool before it
             base = jnp.where(kc > 0, cbid[jnp.clip(kc - 1, 0, cap - 1), c - 1] + 1, 0)
-            col = jnp.arange(c, dtype=_I32)
             ids = ((chunk - kc) * c + base)[:, None] + col[None, :]
             kept_ids = ((rows - jnp.arange(cap, dtype=_I32)) * c)[:, None] + cbid
 
-            def put(full, part):
-                return full.at[rows].set(part.reshape(cap, c), mode="drop",
-                                         unique_indices=True, indices_are_sorted=True)
+            def put(full, part):  # the kept chunks' rows of the buffer, over the clean
+                return full.at[rows].set(part, mode="drop", unique_indices=True,
+                                         indices_are_sorted=True)
 
             out = (put(Y, sol), put(ids, kept_ids))
             if with_weights:
-                out += (put(jnp.pad(w, (0, pad)).reshape(r, c), wsum[0]),)
+                out += (put(Wp, wsum[0]),)
             return tuple(a.reshape(-1)[:n] for a in out)
         return run
 
     def plain(_):
         return _serial_single(y, w, None, with_weights, accurate, skip=False)
 
-    caps = [max(1, -(-int(f * r * 1e6) // 1000000)) for f in _SKIP_TIERS]
-    tier = sum((nk > cp).astype(_I32) for cp in caps)
-    return lax.switch(tier, [compacted(cp) for cp in caps] + [plain], None)
+    small = max(1, -(-int(_SKIP_SMALL * r * 1e6) // 1000000))
+    branch = jnp.where(nk <= small, 0, jnp.where(n_elem <= _SKIP_PLAIN * r, 1, 2))
+    return lax.switch(branch, [compacted(small), compacted(r), plain], None)
 
 
 def _serial_single(y, w, start, with_weights, accurate=False, skip=True):
     if skip and start is None and y.shape[0] >= _SKIP_MIN:
         return _serial_skip(y, w, with_weights, accurate)
+    if skip and start is None and y.shape[0] >= _UNITS_MIN:
+        return _serial_units(y, w, with_weights, accurate)
     sol, bid, *wsum = _serial_flat(y, w, start, with_weights=with_weights, accurate=accurate)
     return (sol, bid - bid[0], *wsum)
 

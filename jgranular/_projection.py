@@ -77,31 +77,24 @@ def _pav_accurate(y, w, start, with_weights=False):
     if not low:
         return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
     seg = (jnp.zeros(n, bool) if start is None else start).at[0].set(True)
-    # S is constant inside a pool: a decrease not at a barrier is two pools out of order
-    inverted = jnp.any(~seg[1:] & (S[1:] < S[:-1]))
 
-    def remerge(_):
-        sw = W[0] if with_weights else _segment_sum(w, ids)[ids]
-        live = jnp.arange(n) <= ids[-1]
-        per_pool = jnp.zeros((n,), S.dtype).at[ids].set(S)
-        pool_w = jnp.zeros((n,), S.dtype).at[ids].set(sw)
-        if start is None:
-            # no barriers: the slots past the last pool get values strictly above it (unit
-            # weights), so that they stay pools of their own and this pass, too, takes the
-            # kernel's sorted-chunk skip (a few pools out of order cost a few chunks)
-            tail = S[-1] + (1 + jnp.abs(S[-1])) * jnp.arange(1, n + 1, dtype=S.dtype)
-            m2, ids2, W2 = _pav.pav(jnp.where(live, per_pool, tail),
-                                    jnp.where(live, pool_w, jnp.ones_like(pool_w)),
-                                    with_weights=True)
-        else:
-            pool_start = jnp.zeros((n,), bool).at[ids].max(seg) | ~live
-            m2, ids2, W2 = _pav.pav(per_pool, jnp.where(live, pool_w, jnp.zeros_like(pool_w)),
-                                    pool_start, with_weights=True)
-        out = (m2[ids], ids2[ids])
-        return out + (W2[ids],) if with_weights else out
+    def inverted(S):  # S is constant inside a pool: a decrease not at a barrier
+        return jnp.any(~seg[1:] & (S[1:] < S[:-1]))
 
-    keep = (S, ids, *W)
-    S, ids, *W = lax.cond(inverted, remerge, lambda _: keep, None)
+    def remerge(out, accurate):
+        # the PAV of the corrected means, element by element: constant on the pools (the
+        # kernel takes a chunk inside a pool as one unit, and most chunks are already in
+        # order), so only the pools out of order merge
+        S = out[0]
+        m2, ids2, W2 = _pav.pav(S, w, start, with_weights=True, accurate=accurate)
+        return (m2, ids2, W2) if with_weights else (m2, ids2)
+
+    out = (S, ids, *W)
+    out = lax.cond(inverted(S), lambda o: remerge(o, True), lambda o: o, out)
+    # the re-summed means of a second near-tie may still be out of order by round-off: the
+    # plain running sums then merge it (their means are ordered by construction)
+    out = lax.cond(inverted(out[0]), lambda o: remerge(o, False), lambda o: o, out)
+    S, ids, *W = out
     return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
 
 

@@ -304,8 +304,7 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
         index, t0c, hc, slotc = xs
         state, new = lax.cond(index < n_active, run_chunk, skip_chunk, state, (t0c, hc))
         if not every_step:
-            frames = jax.tree_util.tree_map(
-                lambda f, v: f.at[slotc].set(v, mode="drop", unique_indices=True), frames, new)
+            frames = _store(frames, new, slotc)
         if progress:
             every = jnp.maximum(1, (n_active + 19) // 20)
             lax.cond((((index + 1) % every == 0) & (index < n_active)) | (index == n_active - 1),
@@ -334,6 +333,27 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
         Gamma=fields["Gamma"] if "Gamma" in outputs else None,
         wall_reaction=fields.get("walls") if "Gamma" in outputs and scene.has_walls else None,
     )
+
+
+def _store(frames, new, slots):
+    """Write row j of the chunk's frames ``new`` [chunk, ...] to frame ``slots[j]``, for the
+    rows that end on a save time (``slots[j]`` < T_cap; the others are skipped).
+
+    A conditional in-place row update per step: a scatter of the whole chunk, even with its
+    rows dropped, visits every element (at N = 1e5 it cost as much as the rest of the step).
+    """
+    cap = jax.tree_util.tree_leaves(frames)[0].shape[0]
+
+    def row(j, frames):
+        slot = slots[j]
+
+        def put(frames):
+            return jax.tree_util.tree_map(
+                lambda f, v: lax.dynamic_update_index_in_dim(f, v[j], slot, 0), frames, new)
+
+        return lax.cond(slot < cap, put, lambda f: f, frames)
+
+    return lax.fori_loop(0, slots.shape[0], row, frames)
 
 
 def _report_progress(index, t, K, chunk):

@@ -508,7 +508,9 @@ SKIP_CASES = {  # name: (n, congested blocks, kept-chunk fraction range: which b
     "sorted": (8192, [], (0, 0)),
     "one_block": (8192, [(1000, 1400)], (0.01, 1 / 8)),
     "blocks_40pc": (5001, [(100, 1100), (2000, 3000)], (1 / 8, 1 / 2)),
-    "blocks_80pc": (8192, [(0, 3000), (3100, 6700)], (1 / 2, 1)),  # the plain kernel
+    # compressed blocks are runs of descending chunks: the full-capacity buffer, one kernel
+    # iteration per chunk inside them
+    "blocks_80pc": (8192, [(0, 3000), (3100, 6700)], (1 / 2, 1)),
     "block_at_the_end": (5001, [(4700, 5001)], (0.01, 1 / 8)),  # the padded chunk kept
     "block_at_the_start": (4096, [(0, 50)], (0.001, 1 / 8)),
 }
@@ -529,6 +531,56 @@ def test_skip_path_matches_scipy_on_step_like_data(case, dtype):
     if hi <= 1 / 2:
         clean = np.repeat(_clean_chunks(y), _CHUNK)[:n]
         assert np.array_equal(np.asarray(sol)[clean], y[clean])
+
+
+def _rows_desc(y):
+    """Which chunks the kernel takes as one unit (non-increasing throughout; numpy)."""
+    from jgranular._pav import _CHUNK
+    r = -(-y.size // _CHUNK)
+    Y = np.pad(np.asarray(y, np.float64), (0, r * _CHUNK - y.size), mode="edge").reshape(r, -1)
+    desc = np.all(Y[:, 1:] <= Y[:, :-1], axis=1)
+    desc[-1] &= y.size % _CHUNK == 0
+    return desc
+
+
+# n: the units-only path (512 <= n < 4096) and the skip path; not multiples of the chunk
+@pytest.mark.parametrize("n", [600, 3001, 8192, 20_011])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_descending_chunks_as_units(n, dtype):
+    # the stepper's congested blocks: inside a compressed block the data descend, so its
+    # chunks enter the kernel as units; the pools and means must be those of scipy
+    rng = np.random.default_rng(n)
+    blocks = [(n // 10, n // 10 + 300), (n // 2, n // 2 + 250), (n - 97, n)]  # one at the end
+    y, w = _step_like(n, blocks, rng, dtype)
+    assert _rows_desc(y).sum() >= 10  # the case exercises the units
+    rtol = 1e-12 if dtype == np.float64 else 1e-6
+    check(y, w, rtol=rtol, exact_blocks=dtype == np.float64)
+    # a descending run whose last chunk ends where the data rise: a pool boundary exactly at
+    # a chunk edge (a unit ends a pool), and the same run made to continue
+    z = np.linspace(1.0, 0.0, n)
+    z[n // 2 + 32 * 3:] += 2.0
+    check(z.astype(dtype), w, rtol=rtol)
+    # ties across unit edges (equal values pool), and a descending chunk that one larger
+    # element after it splits from nothing
+    t = np.repeat(np.arange(n // 64 + 1, dtype=np.float64)[::-1], 64)[:n]
+    check(t.astype(dtype), np.ones(n, dtype), rtol=rtol)
+
+
+def test_units_and_elements_give_the_same_pools():
+    # _kernel_rows directly: the same rows with and without the unit flags
+    from jgranular._pav import _CHUNK, _kernel_rows
+    rng = np.random.default_rng(7)
+    y, w = _step_like(64 * _CHUNK, [(300, 1200), (1500, 1520)], rng)
+    Y, W = jnp.asarray(y).reshape(64, _CHUNK), jnp.asarray(w).reshape(64, _CHUNK)
+    desc = jnp.asarray(_rows_desc(y))
+    assert 10 <= int(desc.sum()) < 64
+    run = jax.jit(lambda u: _kernel_rows(Y, W, u, jnp.int32(y.size), True, False))
+    (s1, b1, w1), (s0, b0, w0) = run(desc), run(jnp.zeros_like(desc))
+    np.testing.assert_array_equal(b1, b0)
+    np.testing.assert_allclose(s1, s0, rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(w1, w0, rtol=1e-13)
+    x_ref, bid_ref = ref_pav(y, w)
+    np.testing.assert_array_equal(np.asarray(b1).reshape(-1), bid_ref)
 
 
 @pytest.mark.parametrize("n", [4096, 5001, 40_000])
