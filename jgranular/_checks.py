@@ -328,32 +328,37 @@ def scene_rules(m, X0, U0, rho_max, xp, walls=(None, None)):
     """The value rules of a scene, written once for numpy (``xp=np``) and traced jnp.
 
     Yields ``(ok, message, args)``: ``ok`` a boolean scalar, ``message`` a template with
-    ``{}`` placeholders filled from ``args`` (the offending index and values).
+    ``{}`` placeholders filled from ``args()`` (the offending index and values; a function,
+    so that a passing check on concrete arrays does not pay for locating a failure).
     """
     for name, a in (("m", m), ("X0", X0), ("U0", U0)):
         bad = ~xp.isfinite(a)
-        i = xp.argmax(bad)
-        yield ~xp.any(bad), f"Scene.{name} must be finite; {name}[{{}}] = {{}}", (i, a[i])
-    i = xp.argmin(m)
-    yield xp.all(m > 0), "Scene.m must be positive; m[{}] = {}", (i, m[i])
+        yield (~xp.any(bad), f"Scene.{name} must be finite; {name}[{{}}] = {{}}",
+               lambda a=a, bad=bad: _at(a, xp.argmax(bad)))
+    yield xp.all(m > 0), "Scene.m must be positive; m[{}] = {}", lambda: _at(m, xp.argmin(m))
     if rho_max is not None:
         r = xp.reshape(rho_max, (-1,))
         bad = xp.isnan(r) | (r <= 0)
-        i = xp.argmax(bad)
         yield (~xp.any(bad), "Scene.rho_max must be positive (inf allowed); rho_max[{}] = {}",
-               (i, r[i]))
+               lambda: _at(r, xp.argmax(bad)))
     if X0.shape[-1] > 1:
         d = xp.diff(X0)
-        i = xp.argmin(d)
-        yield (xp.all(d >= 0), "Scene.X0 must be sorted; X0[{}] = {} > X0[{}] = {}",
-               (i, X0[i], i + 1, X0[i + 1]))
+
+        def unsorted():
+            i = xp.argmin(d)
+            return i, X0[i], i + 1, X0[i + 1]
+
+        yield xp.all(d >= 0), "Scene.X0 must be sorted; X0[{}] = {} > X0[{}] = {}", unsorted
         slack, tol = spacing_slack(X0, m, rho_max, xp)
-        i = xp.argmin(slack)
+
+        def too_close():
+            i = xp.argmin(slack)
+            return i, i + 1, d[i], d[i] - slack[i]
+
         yield (xp.all(slack >= -tol),
                "Scene.X0 violates the maximal density: particles {} and {} are {} apart, less "
                "than the compressed spacing {} (initial density above rho_max); pass "
-               "project=True to project X0 onto the admissible set first",
-               (i, i + 1, d[i], d[i] - slack[i]))
+               "project=True to project X0 onto the admissible set first", too_close)
     yield from _wall_rules(m, X0, rho_max, xp, walls)
 
 
@@ -369,22 +374,26 @@ def _wall_rules(m, X0, rho_max, xp, walls):
     for side, v in (("left", left), ("right", right)):
         if v is not None:
             yield (xp.isfinite(v), f"Scene.walls: the {side} wall must be finite (or None), "
-                   "got {}", (v,))
+                   "got {}", lambda v=v: (v,))
     if left is not None and right is not None:
         yield (left < right, "Scene.walls must be ordered: left = {} is not < right = {}",
-               (left, right))
+               lambda: (left, right))
         need = xp.sum(w)
         yield (right - left >= need - tol, "Scene.walls leave no room: the particles need a "
                "length {} (the sum of m/rho_max) but the walls are {} apart",
-               (need, right - left))
+               lambda: (need, right - left))
     if left is not None:
         edge = X0[0] - 0.5 * w[0]
         yield (edge >= left - tol, "Scene.X0 must lie inside the walls: particle 0 occupies "
-               "[{}, ...], below the left wall {}", (edge, left))
+               "[{}, ...], below the left wall {}", lambda edge=edge: (edge, left))
     if right is not None:
         edge = X0[-1] + 0.5 * w[-1]
         yield (edge <= right + tol, "Scene.X0 must lie inside the walls: the last particle "
-               "occupies [..., {}], above the right wall {}", (edge, right))
+               "occupies [..., {}], above the right wall {}", lambda edge=edge: (edge, right))
+
+
+def _at(a, i):
+    return i, a[i]
 
 
 def _fmt(v):
@@ -399,11 +408,11 @@ def scene_values(m, X0, U0, rho_max, *, walls=(None, None), traced=False):
         from jax.experimental import checkify
 
         for ok, message, args in scene_rules(m, X0, U0, rho_max, jnp, walls):
-            checkify.check(ok, message, *args)
+            checkify.check(ok, message, *args())
         return
     arrays = [np.asarray(a) for a in (m, X0, U0)]
     r = None if rho_max is None else np.asarray(rho_max)
     walls = tuple(None if v is None else np.asarray(v) for v in walls)
     for ok, message, args in scene_rules(*arrays, r, np, walls):
         if not ok:
-            raise ValueError(message.format(*[_fmt(a) for a in args]))
+            raise ValueError(message.format(*[_fmt(a) for a in args()]))

@@ -260,20 +260,22 @@ def _plan(save, t0, h, slot, dtype, chunk, n_chunks, T_cap):
     """The padded grid as arrays: (save [T_cap], t0 [C·chunk], h, slot, active chunks)."""
     K, T = len(t0), len(save)
     cap = chunk * n_chunks
-    # step sizes as differences of the grid rounded to the working dtype, so that t0 + h is
-    # exactly the next step's t0 (a kink of the force at a grid time is counted once)
+    # host arithmetic in the working dtype (IEEE, as on the device), one transfer per array:
+    # step sizes as differences of the grid rounded to that dtype, so that t0 + h is exactly
+    # the next step's t0 (a kink of the force at a grid time is counted once)
+    dt = np.dtype(dtype)
     ends = np.append(t0[1:], save[-1]) if K else np.zeros(0)
-    t0_d = jnp.asarray(t0, dtype)
-    h_d = jnp.asarray(ends, dtype) - t0_d
+    t0_d = t0.astype(dt)
+    h_d = ends.astype(dt) - t0_d
     pad = cap - K
-    t0_p = jnp.concatenate([t0_d, jnp.full((pad,), save[-1], dtype)])
-    h_p = jnp.concatenate([h_d, jnp.zeros((pad,), dtype)])
-    # steps that end on no save time write to distinct out-of-range rows (dropped)
+    t0_p = np.concatenate([t0_d, np.full((pad,), save[-1], dt)])
+    h_p = np.concatenate([h_d, np.zeros((pad,), dt)])
+    # steps that end on no save time point at rows past the frames (not stored)
     slots = np.where(slot >= T, T_cap + np.arange(K), slot) if K else np.zeros(0, np.int64)
     slots = np.concatenate([slots, T_cap + np.arange(K, cap)]).astype(np.int32)
-    save_p = np.concatenate([save, np.full(T_cap - T, save[-1])])
-    return (jnp.asarray(save_p, dtype), t0_p, h_p, jnp.asarray(slots),
-            jnp.asarray(-(-K // chunk), jnp.int32), jnp.asarray(K, jnp.int32))
+    save_p = np.concatenate([save, np.full(T_cap - T, save[-1])]).astype(dt)
+    return tuple(jnp.asarray(a) for a in (save_p, t0_p, h_p, slots,
+                                          np.int32(-(-K // chunk)), np.int32(K)))
 
 
 @partial(jax.jit, static_argnames=("quadrature", "outputs", "chunk", "remat", "progress",
@@ -289,8 +291,27 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
         t0, h = xs
         return model.step(sys_, state, t0, h, force, quadrature, outputs)
 
+    # where the frames go: every step's out of the scan (every_step); without remat, each
+    # step writes its own frame into the frames it carries, only when it ends on a save time
+    # (stacking every step's frame would cost a pass over the state per step); with remat
+    # the frames stay outside the checkpointed chunk (else every chunk boundary would store
+    # them for the backward pass) and are written after each chunk (_store)
+    carried = not every_step and not remat
+
     def run_chunk(state, xs):
-        return lax.scan(step, state, xs)
+        if not carried:
+            return lax.scan(step, state, xs)
+        state, frames = state
+
+        def step_store(carry, xs):
+            state, frames = carry
+            state, frame = step(state, xs[:2])
+            slot = xs[2]
+            frames = lax.cond(slot < save.shape[0], partial(_put, frame, slot),
+                              lambda f: f, frames)
+            return (state, frames), None
+
+        return lax.scan(step_store, (state, frames), xs)
 
     if remat:
         run_chunk = jax.checkpoint(run_chunk)
@@ -302,9 +323,13 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
     def outer(carry, xs):
         state, frames = carry
         index, t0c, hc, slotc = xs
-        state, new = lax.cond(index < n_active, run_chunk, skip_chunk, state, (t0c, hc))
-        if not every_step:
-            frames = _store(frames, new, slotc)
+        if carried:
+            (state, frames), _ = lax.cond(index < n_active, run_chunk, skip_chunk,
+                                          (state, frames), (t0c, hc, slotc))
+        else:
+            state, new = lax.cond(index < n_active, run_chunk, skip_chunk, state, (t0c, hc))
+            if not every_step:
+                frames = _store(frames, new, slotc)
         if progress:
             every = jnp.maximum(1, (n_active + 19) // 20)
             lax.cond((((index + 1) % every == 0) & (index < n_active)) | (index == n_active - 1),
@@ -335,6 +360,12 @@ def _run(scene, force, model, plan, *, quadrature, outputs, chunk, remat, progre
     )
 
 
+def _put(frame, slot, frames):
+    """``frames`` with row ``slot`` set to ``frame`` (in place)."""
+    return jax.tree_util.tree_map(
+        lambda f, v: lax.dynamic_update_index_in_dim(f, v, slot, 0), frames, frame)
+
+
 def _store(frames, new, slots):
     """Write row j of the chunk's frames ``new`` [chunk, ...] to frame ``slots[j]``, for the
     rows that end on a save time (``slots[j]`` < T_cap; the others are skipped).
@@ -347,11 +378,8 @@ def _store(frames, new, slots):
     def row(j, frames):
         slot = slots[j]
 
-        def put(frames):
-            return jax.tree_util.tree_map(
-                lambda f, v: lax.dynamic_update_index_in_dim(f, v[j], slot, 0), frames, new)
-
-        return lax.cond(slot < cap, put, lambda f: f, frames)
+        frame = jax.tree_util.tree_map(lambda v: v[j], new)
+        return lax.cond(slot < cap, partial(_put, frame, slot), lambda f: f, frames)
 
     return lax.fori_loop(0, slots.shape[0], row, frames)
 
