@@ -207,15 +207,26 @@ def paired_ratios(fns, ref, rounds=15, min_time=0.01):
     return med, ratio
 
 
-def kept_fraction(y, chunk=_pav._CHUNK):
-    """Fraction of the chunks that ``_pav._serial_skip`` hands to the kernel (numpy)."""
+def kernel_work(y, chunk=_pav._CHUNK):
+    """(fraction of the chunks the kernel sees, its iterations / n) on ``y``, by the
+    criteria of ``_pav._serial_skip`` / ``_serial_units`` (numpy): below ``_UNITS_MIN`` every
+    element is an iteration, a descending chunk is one, and from ``_SKIP_MIN`` the clean
+    chunks are none."""
     n = y.size
+    if n < _pav._UNITS_MIN:
+        return 1.0, 1.0
     r = -(-n // chunk)
     Y = np.pad(y, (0, r * chunk - n), mode="edge").reshape(r, chunk)
     inc = np.all(Y[:, 1:] > Y[:, :-1], axis=1)
-    left = np.r_[-np.inf, np.maximum.accumulate(Y.max(1))[:-1]]
-    right = np.r_[np.minimum.accumulate(Y.min(1)[::-1])[::-1][1:], np.inf]
-    return float(1 - np.mean(inc & (left < Y[:, 0]) & (Y[:, -1] < right)))
+    desc = np.all(Y[:, 1:] <= Y[:, :-1], axis=1)
+    desc[-1] &= n % chunk == 0
+    kept = np.ones(r, bool)
+    if n >= _pav._SKIP_MIN:
+        left = np.r_[-np.inf, np.maximum.accumulate(Y.max(1))[:-1]]
+        right = np.r_[np.minimum.accumulate(Y.min(1)[::-1])[::-1][1:], np.inf]
+        kept = ~(inc & (left < Y[:, 0]) & (Y[:, -1] < right))
+    iterations = np.sum(kept & desc) + chunk * np.sum(kept & ~desc)
+    return float(np.mean(kept)), float(min(iterations, n) / n)
 
 
 def next_step_data(scene, force, dt, k):
@@ -254,8 +265,8 @@ def step_data_rows(quick):
     rows = []
     print("\nthe stepper's own data (Z − X̃ before a step's projection), float64 unless "
           "said; ratio = median over rounds of time / scipy's time in the round")
-    print(f"{'case':44s} {'pools':>7s} {'kept':>6s} {'scipy µs':>9s} {'jg':>6s} "
-          f"{'plain':>6s} {'jg f32':>7s}")
+    print(f"{'case':44s} {'pools':>7s} {'kept':>6s} {'iter/n':>6s} {'scipy µs':>9s} "
+          f"{'jg':>6s} {'plain':>6s} {'jg f32':>7s}")
     for name, scene, force, dt, k in step_data_cases(quick):
         Z, m = next_step_data(scene, force, dt, k)
         ref = scipy_iso(Z, weights=m)
@@ -270,12 +281,14 @@ def step_data_rows(quick):
         med, ratio = paired_ratios({
             "scipy": lambda: scipy_iso(Z, weights=m).x, "jg": lambda: fwd(Zj, mj),
             "plain": lambda: plain(Zj, mj), "jg_f32": lambda: fwd(Z32, m32)}, "scipy")
+        kept, iters = kernel_work(Z)
         row = {"kind": "step_data", "case": name, "n": int(Z.size),
-               "pools": int(ref.blocks.size - 1), "kept_chunk_fraction": kept_fraction(Z),
+               "pools": int(ref.blocks.size - 1), "kept_chunk_fraction": kept,
+               "kernel_iterations_per_element": iters,
                "seconds": med, "ratio_to_scipy": ratio, "max_abs_err_vs_scipy": err,
                "same_pools_as_scipy": same_pools, "max_abs_err_f32_vs_scipy_f64": err32}
         rows.append(row)
-        print(f"{name:44s} {row['pools']:7d} {row['kept_chunk_fraction']:6.3f} "
+        print(f"{name:44s} {row['pools']:7d} {kept:6.3f} {iters:6.3f} "
               f"{med['scipy'] * 1e6:9.1f} {ratio['jg']:6.2f} {ratio['plain']:6.2f} "
               f"{ratio['jg_f32']:7.2f}")
     return rows

@@ -56,15 +56,20 @@ blocks still to the right of it are only ever written at indices ``> e``, so a
 block's record stays valid while it is on the stack, and the reverse fill only
 overwrites records it has already consumed.
 
-Sorted-chunk skip (single system, no barriers, n >= 4096)
----------------------------------------------------------
+Units and sorted-chunk skip (single system, no barriers)
+--------------------------------------------------------
 A simulation step projects the previous, sorted state plus a small displacement: most
-elements are pools of their own.  ``_serial_skip`` finds, vectorised, the 32-element chunks
-that certainly are (strictly increasing, above everything before, below everything after),
-runs the serial kernel only on the other chunks (gathered into a buffer of one of two static
-capacities, with a dynamic loop length) and scatters the pools back; with more than half of
-the chunks kept it runs the plain kernel.  Same pools; skipped elements come back exactly.
-``accurate=True`` (used below float64) re-sums each pool in the fill with Kahan compensation.
+elements are pools of their own, and the congested blocks are compressed (their data
+descend).  The data are cut into chunks of 32 elements.  From 512 elements
+(``_serial_units``) a chunk that never rises enters the kernel as one *unit* (its mean and
+weight: the data rise at every pool boundary, so such a chunk lies inside one pool); from
+4096 (``_serial_skip``) the chunks that certainly are pools of their own (strictly
+increasing, above everything before, below everything after) are also found, vectorised,
+and left out: the kernel runs on the other chunks only (gathered into a buffer of one of two
+static capacities, with a dynamic loop length) and the pools are scattered back; with more
+than half of the chunks to regress element by element it runs the plain kernel.  Same pools;
+skipped elements come back exactly.  ``accurate=True`` (used below float64) re-sums each
+pool in the fill with Kahan compensation.
 
 Batched kernels
 ---------------
