@@ -43,7 +43,7 @@ from jax.flatten_util import ravel_pytree
 
 from . import _checks as checks
 from ._forces import QUADRATURES
-from ._models import MEMORIES
+from ._models import MEMORIES, as_memory
 from ._observations import OBSERVATIONS
 from ._scene import Scene
 from ._simulate import simulate
@@ -126,8 +126,11 @@ def _residuals(theta, model, observations, memory, spec):
     """Standardised residuals [n_obs] over sqrt(n_obs): their squared sum is the loss."""
     scene, force, mem = _unpack(model(_natural(theta, spec)),
                                 spec.memory if memory is None else memory)
+    # the value checks ran eagerly in _prepare, on the concrete model(params0); inside the
+    # trace they could only see a mix of constants and tracers (a memory model's scene check
+    # on a constant scene stages jnp ops: Lubrication.check_scene then fails on a tracer)
     traj = simulate(scene, force, spec.t_obs[-1], spec.dt, save_at=spec.t_obs, memory=mem,
-                    quadrature=spec.quadrature, outputs=spec.outputs)
+                    quadrature=spec.quadrature, outputs=spec.outputs, validate="none")
     rows = slice(1, None) if spec.t_obs[0] > 0 else slice(None)  # simulate adds t = 0
     frames = {k: getattr(traj, k)[rows] for k in spec.outputs}
     r = jnp.concatenate([o.residuals(frames, scene.m) for o in observations])
@@ -159,21 +162,107 @@ def _named_method(name):
         return optax.lbfgs()
     if name == "adam":
         return optax.adam(_ADAM_LEARNING_RATE)
-    jaxopt = _import_jaxopt()
-    if name == "gauss-newton":
-        return jaxopt.GaussNewton
-    return partial(jaxopt.LevenbergMarquardt, materialize_jac=True, solver="cholesky")
+    if name == "levenberg-marquardt":
+        return _LevenbergMarquardt
+    return _import_jaxopt().GaussNewton
 
 
-def _solver(method, residual_fun, loss_fun):
-    """``(init, step)`` for a method; ``step(θ, state) -> (θ, state, size of the step)``."""
+class _Solver(NamedTuple):
+    """A method as the loop sees it.
+
+    ``init(θ) -> state``; ``step(θ, state) -> (θ, state, size of the proposed step)``;
+    ``value(θ, state)``: the loss ½|r|² at θ; ``final(θ, state) -> (r, J)`` at θ.
+    ``primed``: the state from ``init`` has not evaluated anything yet, and the first call
+    of ``step`` only evaluates θ0 (no step taken)."""
+
+    init: object
+    step: object
+    value: object
+    final: object
+    primed: bool = False
+
+
+def _solver(method, residual_fun, loss_fun, n_obs):
     import optax
 
     if isinstance(method, str):
         method = _named_method(method)
+
+    def value(theta, state):
+        return loss_fun(theta)
+
+    def final(theta, state):
+        return _value_and_jacfwd(residual_fun, theta)
+
+    if method is _LevenbergMarquardt:
+        return _LevenbergMarquardt(residual_fun, n_obs)
     if isinstance(method, optax.GradientTransformation):
-        return _optax_solver(optax.with_extra_args_support(method), loss_fun)
-    return _jaxopt_solver(method(residual_fun=residual_fun))
+        init, step = _optax_solver(optax.with_extra_args_support(method), loss_fun)
+    else:
+        init, step = _jaxopt_solver(method(residual_fun=residual_fun))
+    return _Solver(init, step, value, final)
+
+
+class _LMState(NamedTuple):
+    r: jax.Array  # residuals [n] at the current θ
+    J: jax.Array  # their Jacobian [n, p]
+    value: jax.Array  # ½|r|²
+    damping: jax.Array  # μ; NaN before θ0 is evaluated
+    increase: jax.Array  # ν, the factor of μ after a rejected step
+    delta: jax.Array  # the last proposed step [p]
+
+
+def _LevenbergMarquardt(residual_fun, n_obs, damping_parameter=1e-6):
+    """Levenberg–Marquardt with the materialised Jacobian: jaxopt's algorithm
+    (``jaxopt.LevenbergMarquardt(materialize_jac=True, solver="cholesky")``, Madsen & Nielsen's
+    damping: μ0 = 1e-6·max diag JᵀJ; an accepted step multiplies μ by
+    max(1/3, 1 − (2ρ − 1)³), a rejected one by ν, which then doubles), written for the
+    compiler: the residuals and the Jacobian are evaluated in one forward-mode pass at one
+    place in the program, the loop's body (its first pass evaluates θ0), and kept on
+    acceptance; the loss of the history and the (r, J) of the standard errors come from the
+    state. jaxopt's LM evaluates the residuals at the trial point twice and the Jacobian
+    once more per iteration, and once more each at the start; with the fit's own loss per
+    iteration and final Jacobian, the compiled program held eight copies of the simulation
+    (measured: it compiled in twice the time, ``benchmarks/bench_fit.py --general``). A trial
+    with non-finite residuals is rejected (jaxopt's blend by multiplication carries its NaN
+    on)."""
+    value_and_jac = partial(_value_and_jacfwd, residual_fun)
+
+    def init(theta):
+        p = theta.shape[0]
+        return _LMState(jnp.zeros(n_obs, theta.dtype), jnp.zeros((n_obs, p), theta.dtype),
+                        jnp.asarray(jnp.inf, theta.dtype), jnp.asarray(jnp.nan, theta.dtype),
+                        jnp.asarray(2.0, theta.dtype), jnp.zeros_like(theta))
+
+    def step(theta, s):
+        first = jnp.isnan(s.damping)
+        g = s.J.T @ s.r
+        mu = jnp.where(first, 1.0, s.damping)
+        A = s.J.T @ s.J + mu * jnp.eye(theta.shape[0], dtype=theta.dtype)
+        delta = jnp.where(first, 0.0, -jax.scipy.linalg.solve(A, g, assume_a="pos"))
+        trial = theta + delta
+        r, J = value_and_jac(trial)
+        value = 0.5 * jnp.sum(jnp.square(r))
+        gain = (s.value - value) / (0.5 * delta @ (mu * delta - g))
+        ok = first | ((gain > 0) & jnp.isfinite(value) & jnp.all(jnp.isfinite(J)))
+        cap = jnp.asarray(2.0**32, theta.dtype)
+        damping = jnp.where(ok, mu * jnp.maximum(1 / 3, 1 - (2 * gain - 1) ** 3),
+                            jnp.minimum(mu * s.increase, cap))
+        damping = jnp.where(first, damping_parameter * jnp.max(jnp.sum(jnp.square(J), axis=0)),
+                            damping)
+        increase = jnp.where(ok, jnp.asarray(2.0, theta.dtype),
+                             jnp.minimum(2 * s.increase, cap))
+
+        def keep(new, old):
+            return jnp.where(ok, new, old)
+
+        state = _LMState(keep(r, s.r), keep(J, s.J), keep(value, s.value), damping, increase,
+                         delta)
+        err = jnp.where(first, jnp.inf, jnp.max(jnp.abs(delta)))
+        return keep(trial, theta), state, err
+
+    return _Solver(init, step, lambda theta, s: s.value, lambda theta, s: (s.r, s.J),
+                   primed=True)
 
 
 def _jaxopt_solver(solver):
@@ -200,12 +289,14 @@ def _optax_solver(opt, loss_fun):
     return opt.init, step
 
 
-def _iterate(theta0, init, step, loss_fun, maxiter, xtol):
-    """Run one start. Returns (θ, steps taken, converged, history [maxiter + 1, p + 1])."""
+def _iterate(theta0, solver, maxiter, xtol):
+    """Run one start. Returns (θ, steps taken, converged, history [maxiter + 1, p + 1],
+    final solver state)."""
     p = theta0.shape[0]
+    state = _as_step_output(solver.step, theta0, solver.init(theta0))
     hist = jnp.full((maxiter + 1, p + 1), jnp.nan, theta0.dtype)
-    hist = hist.at[0].set(jnp.append(theta0, loss_fun(theta0)))
-    state = _as_step_output(step, theta0, init(theta0))
+    if not solver.primed:
+        hist = hist.at[0].set(jnp.append(theta0, solver.value(theta0, state)))
 
     def cond(c):
         theta, _, k, err, _ = c
@@ -213,13 +304,16 @@ def _iterate(theta0, init, step, loss_fun, maxiter, xtol):
 
     def body(c):
         theta, state, k, _, hist = c
-        theta, state, err = step(theta, state)
-        return theta, state, k + 1, err, hist.at[k + 1].set(jnp.append(theta, loss_fun(theta)))
+        theta, state, err = solver.step(theta, state)
+        row = jnp.append(theta, solver.value(theta, state))
+        return theta, state, k + 1, err, hist.at[k + 1].set(row)
 
-    carry = (theta0, state, 0, jnp.asarray(jnp.inf, theta0.dtype), hist)
-    theta, _, k, err, hist = lax.while_loop(cond, body, carry)
+    # a primed solver's first pass evaluates θ0 (k = -1 → 0) and fills hist[0]
+    carry = (theta0, state, -1 if solver.primed else 0, jnp.asarray(jnp.inf, theta0.dtype),
+             hist)
+    theta, state, k, err, hist = lax.while_loop(cond, body, carry)
     converged = (err <= xtol) & jnp.all(jnp.isfinite(theta)) & jnp.isfinite(hist[k, -1])
-    return theta, k, converged, hist
+    return theta, k, converged, hist, state
 
 
 def _as_step_output(step, theta, state):
@@ -244,13 +338,13 @@ def _fit_starts(theta0s, model, observations, memory, *, spec, method, maxiter, 
     def loss_fun(theta):
         return 0.5 * jnp.sum(jnp.square(fun(theta)))
 
-    init, step = _solver(method, fun, loss_fun)
-    thetas, ks, conv, hists = lax.map(
-        lambda th: _iterate(th, init, step, loss_fun, maxiter, xtol), theta0s,
+    solver = _solver(method, fun, loss_fun, spec.n_obs)
+    thetas, ks, conv, hists, states = lax.map(
+        lambda th: _iterate(th, solver, maxiter, xtol), theta0s,
         batch_size=None if start_batch == 1 else start_batch)  # None: a plain scan, no vmap
     final = hists[jnp.arange(ks.shape[0]), ks, -1]
     best = jnp.argmin(jnp.where(jnp.isfinite(final), final, jnp.inf))
-    r, J = _value_and_jacfwd(fun, thetas[best])
+    r, J = solver.final(thetas[best], jax.tree.map(lambda a: a[best], states))
     return thetas[best], ks[best], conv[best], hists[best], r, J
 
 
@@ -262,9 +356,18 @@ def _losses(thetas, model, observations, memory, *, spec):
         thetas, batch_size=min(16, thetas.shape[0]))
 
 
-@partial(jax.jit, static_argnames=("spec",))
-def _natural_jit(theta, spec):
-    return _natural(theta, spec)
+def _natural_np(theta, spec, dtype):
+    """:func:`_natural` on the host, over leading axes: θ [..., p] (numpy) → the params
+    pytree of arrays of ``dtype`` [..., *shape]. Eager jnp here would compile a small
+    program per operation (split, reshape, exp: ~0.5 s on the first fit)."""
+    theta = np.asarray(theta)
+    lead = theta.shape[:-1]
+    cuts = np.cumsum([math.prod(shape) for shape in spec.shapes])[:-1]
+    leaves = [v.reshape(lead + shape) for v, shape in
+              zip(np.split(theta, cuts, axis=-1), spec.shapes, strict=True)]
+    leaves = [jnp.asarray(np.exp(v) if pos else v, dtype)
+              for v, pos in zip(leaves, spec.positive, strict=True)]
+    return jax.tree.unflatten(spec.treedef, leaves)
 
 
 # --------------------------------------------------------------------------- statistics
@@ -398,6 +501,8 @@ def _prepare(model, params0, t_obs, observations, dt, memory, quadrature, positi
     leaves, treedef, flags = _check_params(params0, positive)
     out = _call_model(model, params0)
     scene = out[0]
+    # the memory model against the starting scene (e.g. Lubrication refuses a zero gap), eager
+    as_memory(out[2] if len(out) == 3 else memory).check_scene(scene, "eager")
     for i, o in enumerate(obs):
         o.check_scene(scene, f"observations[{i}]")
     n_obs = sum(o.count(scene.n) for o in obs)
@@ -509,6 +614,7 @@ def fit_model(model, params0, t_obs, observations, *, dt=0.01, memory="adhesion"
 
 
 def _result(prob, theta, k, converged, hist, r, J):
+    """The result, on the host (numpy: no small eager programs to compile)."""
     spec, dtype = prob.spec, prob.dtype
     theta_np = np.asarray(theta, np.float64)
     dphi = np.where(prob.log_mask, np.exp(theta_np), 1.0)
@@ -518,14 +624,15 @@ def _result(prob, theta, k, converged, hist, r, J):
     J = np.asarray(J)
     converged = converged and bool(np.all(np.isfinite(J))) and bool(
         np.linalg.cond(J) <= 1 / np.sqrt(np.finfo(dtype).eps))
-    params = _natural_jit(theta, spec)
-    se_flat = jnp.asarray(_stderr(cov), dtype)
-    template = jax.tree.unflatten(spec.treedef, [jnp.zeros(s, dtype) for s in spec.shapes])
-    stderr = ravel_pytree(template)[1](se_flat)
-    hist = hist[: k + 1]
-    history = {"loss": np.asarray(2 * hist[:, -1]),
-               "params": jax.vmap(lambda th: _natural(th, spec))(hist[:, :-1])}
-    return FitModelResult(params=params, stderr=stderr, loss=jnp.sum(jnp.square(r)), n_iter=k,
+    hist = np.asarray(hist)[: k + 1]
+    r = np.asarray(r)
+    # the natural parameters from θ as the device had them (θ in the problem's dtype)
+    params = _natural_np(np.asarray(theta), spec, dtype)
+    stderr = _natural_np(_stderr(cov), spec._replace(positive=(False,) * len(spec.shapes)),
+                         dtype)
+    history = {"loss": 2 * hist[:, -1], "params": _natural_np(hist[:, :-1], spec, dtype)}
+    return FitModelResult(params=params, stderr=stderr,
+                          loss=jnp.asarray(np.sum(np.square(r)), dtype), n_iter=k,
                           converged=converged, history=history, n_obs=spec.n_obs,
                           covariance=cov)
 
