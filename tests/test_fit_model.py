@@ -432,6 +432,67 @@ def test_switching_force_from_tracers_of_a_finer_run():
         assert abs(est - true) < 0.01 * true and abs(est - true) < 3 * se, (name, est, se)
 
 
+# --------------------------------------------------------------------------- lubrication ε
+
+EPS_TRUE, LUB_MASS, LUB_G = 0.01, 0.1, 0.1
+
+
+def _lubricated_column(n=3):
+    """n particles of mass 0.1 (width 0.1 at ρ* = 1) at rest above a floor, gaps 0.2 to the
+    floor and 0.1 between them, falling under gravity g = 0.1 against ε q̇/q."""
+    X0 = 0.5 * LUB_MASS + 0.2 + np.arange(n) * (LUB_MASS + 0.1)
+    return jg.Scene(np.full(n, LUB_MASS), X0, np.zeros(n), walls=(0.0, None))
+
+
+def test_lubrication_eps_from_gaps_to_a_wall():
+    """ε of ``jg.Lubrication`` from the positions of three particles falling onto a floor
+    (12 times in [0.25, 2.5], σ = 1e-3), simulated at dt = 1e-3 and fitted at dt = 0.01.
+
+    ε/m = 0.1 against g = 0.1: without lubrication the bottom particle would reach the
+    floor at t = 2; with it the floor gap shrinks from 0.2 to 7e-3 at t = 2.5 (and the gaps
+    between the particles from 0.1 to 0.03), so ε is seen through how the fall slows down:
+    a 1 % change of ε moves the particles by up to 3e-4 (0.3 σ). Measured: ε −1.07 %
+    (−1.26 stderr); the same fit to noise-free data is −0.81 % off, the first-order model
+    error of the coarse run (implicit Euler in G; −0.42 % at dt = 0.005); over 20 noise
+    seeds the error is −2.8 % … +0.6 %, z = (ε̂ − ε)/stderr −3.0 … +0.5 (mean −1.3, sd 1.0).
+
+    The Jacobian the fit used (jax.jacfwd through the lubrication step's implicit function)
+    against central differences of the simulation in log ε: the standard error (∝ 1/|J|)
+    and the stationarity of the estimate (J_fd·r = 0, to the fit's xtol) hold to 1e-6
+    relative (measured 2.5e-8 and 2e-8 at h = 1e-3; 1e-6 at h = 1e-2, the O(h²)
+    truncation; below h ~ 1e-4 the Newton tolerance √eps/100 of each step shows)."""
+    scene = _lubricated_column()
+    t = np.linspace(0.25, 2.5, 12)
+
+    def model(p):
+        return scene, jg.gravity(LUB_G), jg.Lubrication(p["eps"])
+
+    def positions(eps, dt):
+        return np.asarray(jg.simulate(scene, jg.gravity(LUB_G), 2.5, dt, save_at=t,
+                                      memory=jg.Lubrication(eps), outputs="X").X[1:])
+
+    fine = positions(EPS_TRUE, 1e-3)
+    gaps = fine[:, 0] - 0.5 * LUB_MASS
+    assert gaps[0] > 0.19 and gaps[-1] < 0.05 * gaps[0]  # the floor gap shrinks by > 20
+    X = fine + SIGMA * np.random.default_rng(0).standard_normal(fine.shape)
+    res = jg.fit_model(model, {"eps": 0.5 * EPS_TRUE}, t, jg.Positions(X, sigma=SIGMA),
+                       dt=0.01, positive={"eps": True}, method="levenberg-marquardt")
+    est, se = float(res.params["eps"]), float(res.stderr["eps"])
+    assert res.converged
+    assert abs(est - EPS_TRUE) < 0.05 * EPS_TRUE, est
+    assert abs(est - EPS_TRUE) < 3 * se, (est, se)
+    assert se < 0.02 * EPS_TRUE  # the data constrain ε to better than 2 %
+
+    # the Jacobian, by central differences in θ = log ε at the estimate
+    h = 1e-3
+    J_fd = (positions(est * np.exp(h), 0.01) - positions(est * np.exp(-h), 0.01)) / (2 * h)
+    r = positions(est, 0.01) - X
+    assert res.chi2 == pytest.approx(np.sum(r**2) / SIGMA**2, rel=1e-9)
+    se_fd = est * np.sqrt(np.sum(r**2) / (r.size - 1) / np.sum(J_fd**2))
+    assert se == pytest.approx(se_fd, rel=1e-6)
+    assert abs(np.sum(J_fd * r)) < 1e-6 * np.linalg.norm(J_fd) * np.linalg.norm(r)
+
+
 # --------------------------------------------------------------------------- command line
 
 
