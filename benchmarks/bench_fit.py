@@ -17,14 +17,22 @@ the load average is recorded with the numbers.
 
 the general fit (``jg.fit_model``) instead, into fit_general.json: a harmonic trap's (k, c)
 from 6 density histograms (100 bins) of a run with 10x the particles and dt/10, fitted at
-dt = 0.01 (errors, wall time with and without compilation); and a FunctionForce with 10
+dt = 0.01 (errors, wall time with and without compilation); a FunctionForce with 10
 parameters (Legendre coefficients) from positions: the cost of one loss + Jacobian
-(``jax.jacfwd``, 10 tangents) against one forward simulation, and the wall time of the whole
-fit, first call (compile + run) and a repeated call.
+(``jax.jacfwd``, 10 tangents) against one forward simulation, the wall time of the whole
+fit, first call (compile + run) and a repeated call, the first calls of fit_model's
+Levenberg–Marquardt and of ``jaxopt.LevenbergMarquardt`` interleaved (a new model function
+each time: each compiles afresh) with the number of programs compiled, and the first call
+split into tracing, lowering and compiling, against compiling one residuals + Jacobian
+program alone; and the lubrication ε (``jg.Lubrication``) from three particles falling
+onto a floor (the case of ``tests/test_fit_model.py``).
 """
 
 import argparse
+import logging
 import os
+import time
+from functools import partial
 
 import jax
 
@@ -221,17 +229,111 @@ def bench_trap_density(n, repeats):
             "converged": res.converged, "first_call_s": first, "run_s": best}
 
 
-def bench_ten_parameters(n, repeats):
+class _CompileCount(logging.Handler):
+    """Counts XLA compilations (``jax_log_compiles`` records) while active."""
+
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Finished XLA compilation of "):
+            self.names.append(msg.split(" of ", 1)[1].split(" in ")[0])
+
+    def __enter__(self):
+        jax.config.update("jax_log_compiles", True)
+        self._level = logging.getLogger("jax").level
+        logging.getLogger("jax").addHandler(self)
+        logging.getLogger("jax").setLevel(logging.WARNING)
+        return self
+
+    def __exit__(self, *exc):
+        logging.getLogger("jax").removeHandler(self)
+        logging.getLogger("jax").setLevel(self._level)
+        jax.config.update("jax_log_compiles", False)
+
+
+def _jaxopt_lm():
+    """jaxopt's own Levenberg–Marquardt as a method object: the fit's LM before it was
+    rewritten (same algorithm, three simulations per iteration in the program)."""
+    return partial(jg._fit._import_jaxopt().LevenbergMarquardt, materialize_jac=True,
+                   solver="cholesky")
+
+
+def _first_calls(make_model, params0, t, obs, methods, rounds, **kw):
+    """First (compile + run) and repeated calls of fit_model for each method, interleaved
+    ``rounds`` times; each round builds a new model function, so each first call compiles
+    afresh (the cache is per function object). Returns {label: row} and the per-round
+    ratios of the first calls to the first method's."""
+    rows = {label: {"first_call_s": [], "repeat_s": [], "programs": None}
+            for label in methods}
+    for _ in range(rounds):
+        for label, method in methods.items():
+            model = make_model()
+            with _CompileCount() as cc:
+                t0 = time.perf_counter()
+                res = jg.fit_model(model, params0, t, obs, method=method, **kw)
+                t1 = time.perf_counter()
+            jg.fit_model(model, params0, t, obs, method=method, **kw)
+            t2 = time.perf_counter()
+            rows[label]["first_call_s"].append(t1 - t0)
+            rows[label]["repeat_s"].append(t2 - t1)
+            rows[label]["programs"] = cc.names
+            rows[label]["n_iter"], rows[label]["converged"] = res.n_iter, res.converged
+            rows[label]["estimate"] = np.asarray(jax.tree.leaves(res.params)[0]).tolist()
+    first = list(methods)[0]
+    for row in rows.values():
+        row["ratio_to_" + first] = [a / b for a, b in zip(row["first_call_s"],
+                                                          rows[first]["first_call_s"])]
+    return rows
+
+
+def _compile_breakdown(make_model, params0, t, obs, jac_fun):
+    """Seconds of tracing, lowering and compiling the fit's program (fit_model's default
+    LM), and of compiling one residuals + Jacobian program alone (``jac_fun``, the floor)."""
+    from jgranular import _fit
+
+    model = make_model()
+    prob = _fit._prepare(model, params0, t, obs, 0.01, "adhesion", "exact", None)
+    th = jnp.asarray(prob.theta0[None], prob.dtype)
+    out = {}
+    t0 = time.perf_counter()
+    traced = _fit._fit_starts.trace(th, prob.model, prob.observations, prob.memory,
+                                    spec=prob.spec, method="levenberg-marquardt", maxiter=50,
+                                    xtol=1e-8, start_batch=1)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    lowered.compile()
+    t3 = time.perf_counter()
+    out["fit_program"] = {"trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2,
+                          "stablehlo_chars": len(lowered.as_text())}
+    t0 = time.perf_counter()
+    lowered = jax.jit(jac_fun).trace(th[0]).lower()
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    out["residuals_and_jacobian_alone"] = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1,
+                                           "stablehlo_chars": len(lowered.as_text())}
+    return out
+
+
+def bench_ten_parameters(n, repeats, rounds):
     truth = 0.05 * np.array([1.0, -2.0, 0.5, 1.0, -0.5, 0.3, -0.2, 0.2, 0.1, -0.1])
     scene = jg.from_density(lambda x: 0.2 + 0 * x, (-1.0, 1.0), n)
     t = np.linspace(0.2, 2.0, 10)
 
-    def model(a):
-        return scene, jg.FunctionForce(_legendre, a)
+    def make_model():
+        def model(a):
+            return scene, jg.FunctionForce(_legendre, a)
+        return model
 
+    model = make_model()
     X = np.asarray(jg.simulate(*model(jnp.asarray(truth)), 2.0, 1e-3, save_at=t,
                                outputs="X").X[1:])
     X = X + SIGMA * np.random.default_rng(3).standard_normal(X.shape)
+    obs = jg.Positions(X, sigma=SIGMA)
 
     def positions(a):
         return jg.simulate(*model(a), 2.0, 0.01, save_at=t, outputs="X").X[1:]
@@ -247,12 +349,50 @@ def bench_ten_parameters(n, repeats):
     costs = {k: {"s": v, "relative": v / secs["simulation"]} for k, v in secs.items()}
 
     def run():
-        return jg.fit_model(model, jnp.zeros(10), t, jg.Positions(X, sigma=SIGMA),
-                            method="levenberg-marquardt")
+        return jg.fit_model(model, jnp.zeros(10), t, obs, method="levenberg-marquardt")
 
     res, first, best = _first_and_best(run, max(1, repeats // 3))
     z = np.abs(np.asarray(res.params) - truth) / np.asarray(res.stderr)
+    methods = {"levenberg-marquardt": "levenberg-marquardt",
+               "jaxopt.LevenbergMarquardt": _jaxopt_lm()}
+    first_calls = _first_calls(make_model, jnp.zeros(10), t, obs, methods, rounds)
+    breakdown = _compile_breakdown(make_model, jnp.zeros(10), t, obs,
+                                   jax.jacfwd(lambda a: residuals(a)[0]))
     return {"n": n, "n_params": 10, "costs": costs, "max_z": float(z.max()),
+            "n_iter": res.n_iter, "converged": res.converged, "first_call_s": first,
+            "run_s": best, "first_calls_interleaved": first_calls,
+            "compile_breakdown": breakdown}
+
+
+def bench_lubrication_eps(repeats):
+    """ε of jg.Lubrication from three particles falling onto a floor: the case of
+    tests/test_fit_model.py::test_lubrication_eps_from_gaps_to_a_wall (data at dt 1e-3,
+    σ = 1e-3, fit at dt 0.01), plus the fit to the noise-free data (the model error)."""
+    eps, m, g = 0.01, 0.1, 0.1
+    X0 = 0.5 * m + 0.2 + np.arange(3) * (m + 0.1)
+    scene = jg.Scene(np.full(3, m), X0, np.zeros(3), walls=(0.0, None))
+    t = np.linspace(0.25, 2.5, 12)
+
+    def model(p):
+        return scene, jg.gravity(g), jg.Lubrication(p["eps"])
+
+    fine = np.asarray(jg.simulate(scene, jg.gravity(g), 2.5, 1e-3, save_at=t,
+                                  memory=jg.Lubrication(eps), outputs="X").X[1:])
+    X = fine + SIGMA * np.random.default_rng(0).standard_normal(fine.shape)
+    kw = dict(dt=0.01, positive={"eps": True}, method="levenberg-marquardt")
+
+    def run(data=X):
+        return jg.fit_model(model, {"eps": 0.5 * eps}, t, jg.Positions(data, sigma=SIGMA),
+                            **kw)
+
+    res, first, best = _first_and_best(run, repeats)
+    clean = run(fine)
+    est, se = float(res.params["eps"]), float(res.stderr["eps"])
+    return {"n": 3, "eps_true": eps, "eps_over_m": eps / m, "g": g, "times": t.tolist(),
+            "floor_gap": [float(fine[0, 0] - 0.5 * m), float(fine[-1, 0] - 0.5 * m)],
+            "estimate": est, "stderr": se, "error_pct": 100 * (est - eps) / eps,
+            "z": (est - eps) / se,
+            "noise_free_error_pct": 100 * (float(clean.params["eps"]) - eps) / eps,
             "n_iter": res.n_iter, "converged": res.converged, "first_call_s": first,
             "run_s": best}
 
@@ -260,7 +400,8 @@ def bench_ten_parameters(n, repeats):
 def main_general(quick):
     info = machine_info()
     trap = bench_trap_density(100 if quick else 200, 2 if quick else 3)
-    ten = bench_ten_parameters(30 if quick else 60, 3 if quick else 10)
+    ten = bench_ten_parameters(30 if quick else 60, 3 if quick else 10, 1 if quick else 3)
+    lub = bench_lubrication_eps(2 if quick else 3)
     print(f"fit_model, {describe(info)}")
     print(f"trap from densities (N = {trap['n_model']}, data N = {trap['n_data']} at dt 1e-3, "
           f"fit dt 0.01): k {trap['k']:.5f} ({trap['k_error_pct']:+.3f} %), c {trap['c']:.5f} "
@@ -272,7 +413,24 @@ def main_general(quick):
     print(f"10-parameter fit: {ten['n_iter']} iterations, converged {ten['converged']}, max "
           f"|z| {ten['max_z']:.2f}, first call {ten['first_call_s']:.1f} s (target < 30 s), "
           f"repeated {ten['run_s']:.2f} s")
-    result = {"trap_density": trap, "ten_parameters": ten,
+    for label, row in ten["first_calls_interleaved"].items():
+        ratios = row["ratio_to_levenberg-marquardt"]
+        print(f"  first calls, {label:26s} " + " ".join(f"{x:5.2f}" for x in
+              row["first_call_s"]) + f" s (x{min(ratios):.2f}..{max(ratios):.2f} of ours), "
+              f"repeated {min(row['repeat_s']):.3f} s, {len(row['programs'])} programs "
+              f"compiled, {row['n_iter']} iterations")
+    b = ten["compile_breakdown"]
+    print(f"  fit program: trace {b['fit_program']['trace_s']:.2f} s, lower "
+          f"{b['fit_program']['lower_s']:.2f} s, compile {b['fit_program']['compile_s']:.2f} s "
+          f"({b['fit_program']['stablehlo_chars']} chars of StableHLO); residuals+Jacobian "
+          f"alone: compile {b['residuals_and_jacobian_alone']['compile_s']:.2f} s "
+          f"({b['residuals_and_jacobian_alone']['stablehlo_chars']} chars)")
+    print(f"lubrication eps (3 particles onto a floor, eps/m = {lub['eps_over_m']:g}, floor gap "
+          f"{lub['floor_gap'][0]:.2f} -> {lub['floor_gap'][1]:.1e}): eps {lub['estimate']:.6f} "
+          f"({lub['error_pct']:+.2f} %, {lub['z']:+.2f} stderr; noise-free "
+          f"{lub['noise_free_error_pct']:+.2f} %), {lub['n_iter']} iterations, first call "
+          f"{lub['first_call_s']:.1f} s, repeated {lub['run_s']:.2f} s")
+    result = {"trap_density": trap, "ten_parameters": ten, "lubrication_eps": lub,
               "machine": info | {"load_avg_1min_at_end": os.getloadavg()[0]}}
     print(f"wrote {write_results('fit_general', quick, result)}")
 

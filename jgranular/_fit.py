@@ -11,18 +11,25 @@ as θ = log φ.
 Solvers (one code path: each proposes a step, one ``lax.while_loop`` drives them all):
 
 - ``"gauss-newton"``: ``jaxopt.GaussNewton`` (matrix-free: CG on JᵀJ from ``jvp``/``vjp``).
-- ``"levenberg-marquardt"``: ``jaxopt.LevenbergMarquardt`` with the Jacobian materialised by
-  ``jax.jacfwd`` (forward mode: one pass per parameter, cheap for a few parameters).
+- ``"levenberg-marquardt"``: jaxopt's Levenberg–Marquardt algorithm (Madsen–Nielsen
+  damping, the Jacobian materialised by ``jax.jacfwd``: one forward-mode pass for a few
+  parameters), written here so that the compiled program holds one residual+Jacobian pass
+  (jaxopt's holds three simulations per iteration; see :func:`_LevenbergMarquardt`). The
+  first fit of a model is compile-bound: ``benchmarks/bench_fit.py --general`` times both;
+  ``jaxopt.LevenbergMarquardt`` itself can still be passed as the method (and is the
+  reference of ``tests/test_fit_model.py::test_levenberg_marquardt_matches_jaxopt``).
 - ``"lbfgs"``, ``"adam"``: ``optax.lbfgs()`` and ``optax.adam`` on the loss, reverse mode.
 
-jaxopt's Gauss–Newton and Levenberg–Marquardt are kept (not optimistix) because they are
-what the landed fit used and reproduce its results; optimistix is not a dependency.
+jaxopt's Gauss–Newton and the Levenberg–Marquardt algorithm are kept (not optimistix)
+because they are what the landed fit used and reproduce its results; optimistix is not a
+dependency.
 
 The loop stops when the proposed step is at most ``xtol`` in every θ coordinate (relative
 changes, for the log-parametrised ones), or after ``maxiter`` steps.
 
-Standard errors: ``cov(θ) = σ̂² (JᵀJ)⁻¹`` with J the Jacobian (``jax.jacfwd``) of the
-standardised residuals at the estimate and ``σ̂² = χ² / (n_obs − p)`` (the scale of the
+Standard errors: ``cov(θ) = σ̂² (JᵀJ)⁻¹`` with J the Jacobian (``jax.jacfwd``; for
+Levenberg–Marquardt, the one its state holds) of the standardised residuals at the
+estimate and ``σ̂² = χ² / (n_obs − p)`` (the scale of the
 residuals is estimated: a σ off by a constant factor changes no standard error), mapped to
 the natural parameters by the delta method, ``cov(φ) = D cov(θ) D`` with D = dφ/dθ
 (φ for the log-parametrised coordinates, 1 for the others). They assume independent
@@ -223,7 +230,7 @@ def _LevenbergMarquardt(residual_fun, n_obs, damping_parameter=1e-6):
     state. jaxopt's LM evaluates the residuals at the trial point twice and the Jacobian
     once more per iteration, and once more each at the start; with the fit's own loss per
     iteration and final Jacobian, the compiled program held eight copies of the simulation
-    (measured: it compiled in twice the time, ``benchmarks/bench_fit.py --general``). A trial
+    (``benchmarks/bench_fit.py --general`` times the first calls of both). A trial
     with non-finite residuals is rejected (jaxopt's blend by multiplication carries its NaN
     on)."""
     value_and_jac = partial(_value_and_jacfwd, residual_fun)
@@ -293,7 +300,9 @@ def _iterate(theta0, solver, maxiter, xtol):
     """Run one start. Returns (θ, steps taken, converged, history [maxiter + 1, p + 1],
     final solver state)."""
     p = theta0.shape[0]
-    state = _as_step_output(solver.step, theta0, solver.init(theta0))
+    state = solver.init(theta0)
+    if not solver.primed:  # our LM's state has its final dtypes: no second trace of step
+        state = _as_step_output(solver.step, theta0, state)
     hist = jnp.full((maxiter + 1, p + 1), jnp.nan, theta0.dtype)
     if not solver.primed:
         hist = hist.at[0].set(jnp.append(theta0, solver.value(theta0, state)))

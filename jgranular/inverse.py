@@ -24,8 +24,9 @@ What is not fitted, and why:
   at fixed grid times, so ∂X/∂t* is identically 0. Only ``"exact"`` (the step split at t*)
   gives the true derivative.
 
-Solvers and stopping: those of :func:`jgranular.fit_model` (Gauss–Newton and
-Levenberg–Marquardt from jaxopt, L-BFGS and Adam from optax; stop on a step ≤ ``xtol``).
+Solvers and stopping: those of :func:`jgranular.fit_model` (Gauss–Newton from jaxopt,
+jaxopt's Levenberg–Marquardt algorithm, L-BFGS and Adam from optax; stop on a step ≤
+``xtol``).
 
 Standard errors: ``σ̂² (JᵀJ)⁻¹`` with ``σ̂² = RSS / (n_obs − n_params)``, J the Jacobian of the
 raw residuals at the estimate (``jax.jacfwd``) with respect to θ, mapped to φ by the delta

@@ -8,6 +8,7 @@ method, a FunctionForce coverage test and the memory-model attribution.
 """
 
 import json
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -263,6 +264,36 @@ def test_stderr_coverage_function_force(trap_positions):
     assert covered.sum(axis=0).min() >= 16, covered.sum(axis=0)  # P(<= 15 of 20 | 95%) = 0.3%
     ratio = est.std(axis=0, ddof=1) / se.mean(axis=0)
     assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+
+
+def test_levenberg_marquardt_matches_jaxopt(trap_positions):
+    """fit_model's Levenberg–Marquardt (one residual+Jacobian pass in the program) against
+    ``jaxopt.LevenbergMarquardt`` itself, the independent reference of the same algorithm:
+    the same iterates, from a start where the first six trial steps are rejected (the loss
+    stays at 1.55e5 while the damping grows) before it converges. Measured: loss histories
+    agree to 1e-12 relative, estimates to 1e-15."""
+    model, t, clean = trap_positions
+    obs = jg.Positions(clean + SIGMA * np.random.default_rng(0).standard_normal(clean.shape),
+                       sigma=SIGMA)
+    jaxopt = jg._fit._import_jaxopt()
+    kw = dict(positive={"k": True, "c": False})
+    ours = jg.fit_model(model, {"k": 0.05, "c": 1.0}, t, obs, method="levenberg-marquardt",
+                        **kw)
+    ref = jg.fit_model(model, {"k": 0.05, "c": 1.0}, t, obs, **kw,
+                       method=partial(jaxopt.LevenbergMarquardt, materialize_jac=True,
+                                      solver="cholesky"))
+    assert ours.converged and ref.converged and ours.n_iter == ref.n_iter
+    loss = ref.history["loss"]
+    assert np.sum(loss[1:] == loss[0]) >= 3  # rejected steps: θ (and the loss) kept
+    np.testing.assert_allclose(ours.history["loss"], loss, rtol=1e-10)
+    for name in ("k", "c"):
+        np.testing.assert_allclose(np.asarray(ours.history["params"][name]),
+                                   np.asarray(ref.history["params"][name]), rtol=1e-10)
+        np.testing.assert_allclose(float(ours.params[name]), float(ref.params[name]),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(float(ours.stderr[name]), float(ref.stderr[name]),
+                                   rtol=1e-10)
+    assert float(ours.params["k"]) == pytest.approx(1.5, rel=0.01)
 
 
 # --------------------------------------------------------------------------- memory model
