@@ -321,6 +321,7 @@ def _iterate(theta0, solver, maxiter, xtol):
     carry = (theta0, state, -1 if solver.primed else 0, jnp.asarray(jnp.inf, theta0.dtype),
              hist)
     theta, state, k, err, hist = lax.while_loop(cond, body, carry)
+    k = jnp.maximum(k, 0)  # (a non-finite θ0 is never evaluated: k stays -1 when primed)
     converged = (err <= xtol) & jnp.all(jnp.isfinite(theta)) & jnp.isfinite(hist[k, -1])
     return theta, k, converged, hist, state
 
