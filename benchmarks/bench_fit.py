@@ -286,6 +286,7 @@ def _first_calls(make_model, params0, t, obs, methods, rounds, **kw):
     for row in rows.values():
         row["ratio_to_" + first] = [a / b for a, b in zip(row["first_call_s"],
                                                           rows[first]["first_call_s"])]
+        row["median_ratio_to_" + first] = float(np.median(row["ratio_to_" + first]))
     return rows
 
 
@@ -400,7 +401,7 @@ def bench_lubrication_eps(repeats):
 def main_general(quick):
     info = machine_info()
     trap = bench_trap_density(100 if quick else 200, 2 if quick else 3)
-    ten = bench_ten_parameters(30 if quick else 60, 3 if quick else 10, 1 if quick else 3)
+    ten = bench_ten_parameters(30 if quick else 60, 3 if quick else 10, 1 if quick else 5)
     lub = bench_lubrication_eps(2 if quick else 3)
     print(f"fit_model, {describe(info)}")
     print(f"trap from densities (N = {trap['n_model']}, data N = {trap['n_data']} at dt 1e-3, "
@@ -416,7 +417,8 @@ def main_general(quick):
     for label, row in ten["first_calls_interleaved"].items():
         ratios = row["ratio_to_levenberg-marquardt"]
         print(f"  first calls, {label:26s} " + " ".join(f"{x:5.2f}" for x in
-              row["first_call_s"]) + f" s (x{min(ratios):.2f}..{max(ratios):.2f} of ours), "
+              row["first_call_s"]) + f" s (x{min(ratios):.2f}..{max(ratios):.2f}, median "
+              f"x{np.median(ratios):.2f} of ours), "
               f"repeated {min(row['repeat_s']):.3f} s, {len(row['programs'])} programs "
               f"compiled, {row['n_iter']} iterations")
     b = ten["compile_breakdown"]
