@@ -22,8 +22,8 @@ def cells(line):
 
 def table_row(results, builder):
     """The rendered cells of the row made by ``builder``."""
-    index = [b for b, *_ in pt.ROWS].index(builder)
-    return cells(pt.render_rows(results)[2 + index])
+    entry = next(e for e in pt.ROWS if e[0] is builder)
+    return cells(pt.render_row(results, entry))
 
 
 def simulation(left=1.1, exact=0.9, cvxopt=416.0):
@@ -206,3 +206,40 @@ def test_numbers():
     assert [pt.count(n) for n in (1000, 2000, 100_000, 200)] == ["1e3", "2000", "1e5", "200"]
     assert pt.target(1.5) == "1.5" and pt.target(500.0) == "500" and pt.target(1e-3) == "0.001"
     assert pt.cell("a | b") == "a \\| b"
+
+
+def fit_general(**sections):
+    ten = {"n": 60, "n_params": 10, "n_iter": 5, "run_s": 0.15, "first_call_s": 5.3,
+           "costs": {"simulation": {"s": 3.6e-3, "relative": 1.0},
+                     "loss+Jacobian (jacfwd, 10 tangents)": {"s": 1.6e-2, "relative": 4.47}}}
+    d = {"machine": {"load_avg_1min_at_start": 4.0}, "ten_parameters": ten}
+    for k, v in sections.items():
+        (ten if k == "first_calls_interleaved" else d)[k] = v
+    return {"fit_general": d}
+
+
+def test_optional_fit_rows_are_left_out_when_their_section_is_absent():
+    lines = pt.render_rows(fit_general())
+    assert len(lines) == 2 + len(pt.ROWS) - 2
+    assert not any("interleaved rounds" in ln or "lubrication ε" in ln for ln in lines)
+    ten = [cells(ln) for ln in lines if "10-parameter" in ln][0]
+    assert ten[4] == "fit < 30 s: 150 ms after compile, 5.30 s with it ✓"
+
+
+def test_optional_fit_rows_when_present():
+    calls = {"levenberg-marquardt": {"first_call_s": [6.0, 5.0, 7.0], "programs": ["p"]},
+             "jaxopt.LevenbergMarquardt": {"first_call_s": [10.0, 10.0, 14.0],
+                                           "ratio_to_levenberg-marquardt": [2.0, 1.25, 1.6]}}
+    lub = {"n": 3, "eps_over_m": 0.1, "g": 0.1, "floor_gap": [0.197, 0.00713],
+           "times": [0.25] * 12, "error_pct": -6.0, "z": -1.26, "noise_free_error_pct": -0.81,
+           "n_iter": 6, "first_call_s": 10.7, "run_s": 0.066}
+    res = fit_general(first_calls_interleaved=calls, lubrication_eps=lub)
+    row = table_row(res, pt.row_fit_first_calls)
+    assert row[1] == "6.00 / 5.00 / 7.00 s, 1 program"
+    assert row[3] == "median 0.62× (0.50–0.80×)"  # ours / jaxopt's: 1 / the stored ratios
+    row = table_row(res, pt.row_fit_lubrication)
+    assert "floor gap 0.2 → 0.007), 12 frames" in row[0]
+    assert row[1].startswith("ε −6.00 % (−1.26 stderr; −0.81 % on noise-free data)")
+    assert row[4] == "ε 5 % ✗"  # |−6 %| is over 5 %
+    lub["error_pct"] = -1.07
+    assert table_row(res, pt.row_fit_lubrication)[4] == "ε 5 % ✓"

@@ -57,6 +57,7 @@ TARGETS = {
     "fit_seconds": 30.0,          # first call, compilation included
     "fit_k_pct": 1.0,
     "fit_c_abs": 1e-3,
+    "fit_eps_pct": 5.0,           # the lubrication ε from gaps to a floor
     "lubrication": 5.0,           # lubrication step / adhesion step, N = 2000 (aim 3)
 }
 
@@ -65,6 +66,10 @@ OK, MISS = "✓", "✗"
 
 class NotMeasured(Exception):
     """A row's file or key is missing."""
+
+
+class Absent(Exception):
+    """An optional row's section is not in its (present) file: the row is left out."""
 
 
 # --- formatting -----------------------------------------------------------------------------
@@ -483,6 +488,47 @@ def row_fit_ten(res):
             f"{times(ten['first_call_s'])} with it {at_most(ten['first_call_s'], sec)}"]
 
 
+def optional(d, key):
+    """``d[key]``; an optional row is left out (not "not measured") when it is absent."""
+    if key not in d:
+        raise Absent(key)
+    return d[key]
+
+
+def row_fit_first_calls(res):
+    ten = get(res, "fit_general")["ten_parameters"]
+    calls = optional(ten, "first_calls_interleaved")
+    ours, jx = calls["levenberg-marquardt"], calls["jaxopt.LevenbergMarquardt"]
+    over = [1 / r for r in jx["ratio_to_levenberg-marquardt"]]  # ours / jaxopt's, per round
+    programs = len(ours["programs"])
+    extra = ""
+    if "compile_breakdown" in ten:
+        cb = ten["compile_breakdown"]
+        alone = cb["residuals_and_jacobian_alone"]["compile_s"]
+        extra = (f" (its compile {times(cb['fit_program']['compile_s'])}; one residuals + "
+                 f"Jacobian program alone {times(alone)})")
+    return [f"same fit's first call, {len(over)} interleaved rounds (a new model function "
+            "each): `fit_model`'s Levenberg–Marquardt vs `jaxopt.LevenbergMarquardt`",
+            f"{times(*ours['first_call_s'])}, {programs} program{'s' * (programs != 1)}{extra}",
+            times(*jx["first_call_s"]),
+            f"median {num(statistics.median(over))}× ({num(min(over))}–{num(max(over))}×)",
+            "measured"]
+
+
+def row_fit_lubrication(res):
+    lub = optional(get(res, "fit_general"), "lubrication_eps")
+    t = TARGETS["fit_eps_pct"]
+    gap = lub["floor_gap"]
+    return [f"`jg.fit_model`: lubrication ε (`jg.Lubrication`), {lub['n']} particles falling "
+            f"onto a floor (ε/m = {lub['eps_over_m']:.3g}, g = {lub['g']:g}, floor gap "
+            f"{gap[0]:.2g} → {gap[-1]:.1g}), {len(lub['times'])} frames (same run)",
+            f"ε {signed(lub['error_pct'], '.2f')} % ({signed(lub['z'], '.2f')} stderr; "
+            f"{signed(lub['noise_free_error_pct'], '.2f')} % on noise-free data); "
+            f"{lub['n_iter']} iterations, {times(lub['first_call_s'])} first call, "
+            f"{times(lub['run_s'])} after", "", "",
+            f"ε {target(t)} % {at_most(abs(lub['error_pct']), t)}"]
+
+
 def row_lubrication(res):
     cost = get(res, "memory_models")["cost"]
     rows = cost["rows"]
@@ -528,6 +574,9 @@ ROWS = [
      "k 1 %, c 0.001"),
     (row_fit_ten, ["fit_general"], "`jg.fit_model`: 10-parameter `FunctionForce`",
      "fit < 30 s"),
+    (row_fit_first_calls, ["fit_general"], "`jg.fit_model`: first calls vs jaxopt's LM",
+     "measured"),
+    (row_fit_lubrication, ["fit_general"], "`jg.fit_model`: lubrication ε", "ε 5 %"),
     (row_lubrication, ["memory_models"], "`memory=jg.Lubrication(ε)` step cost",
      "≤ 5× (aim 3×)"),
 ]
@@ -537,23 +586,33 @@ def cell(text):
     return str(text).replace("|", "\\|").replace("\n", " ")
 
 
+def render_row(results, entry):
+    """One table line for a ROWS entry, or None for an optional row without its data."""
+    build, files, label, target = entry
+    try:
+        out = build(results)
+    except Absent:
+        return None
+    except (NotMeasured, KeyError, IndexError, TypeError, ValueError, ZeroDivisionError,
+            StopIteration, AttributeError):
+        cells = [label, "not measured", "", "", target]
+    else:
+        if isinstance(out, tuple):  # the builder says which of its files it read
+            cells, files = out
+        else:
+            cells = out
+    src = "; ".join(source(results, f) for f in files
+                    if f in results or len(files) == 1 or f == files[-1])
+    return "| " + " | ".join(cell(c) for c in [*cells, src]) + " |"
+
+
 def render_rows(results):
     """The table's lines (header, rule, one line per row)."""
     lines = [HEADER, "|" + "---|" * 6]
-    for build, files, label, target in ROWS:
-        try:
-            out = build(results)
-        except (NotMeasured, KeyError, IndexError, TypeError, ValueError, ZeroDivisionError,
-                StopIteration, AttributeError):
-            cells = [label, "not measured", "", "", target]
-        else:
-            if isinstance(out, tuple):  # the builder says which of its files it read
-                cells, files = out
-            else:
-                cells = out
-        src = "; ".join(source(results, f) for f in files
-                        if f in results or len(files) == 1 or f == files[-1])
-        lines.append("| " + " | ".join(cell(c) for c in [*cells, src]) + " |")
+    for entry in ROWS:
+        line = render_row(results, entry)
+        if line is not None:
+            lines.append(line)
     return lines
 
 
