@@ -69,6 +69,15 @@ def test_check_fails_on_a_drifted_number_and_write_repairs_it(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_a_readme_without_markers_is_an_error(tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_text("# no table\n")
+    assert pt.main(["--check"], readme=readme) == 2
+    assert pt.main(["--write"], readme=readme) == 2
+    assert readme.read_text() == "# no table\n"
+    assert "perf-table:begin" in capsys.readouterr().err
+
+
 def test_replace_needs_one_pair_of_markers():
     with pytest.raises(ValueError, match="perf-table:begin"):
         pt.replace("no markers here\n", "x\n")

@@ -9,7 +9,7 @@ measured".
     python tools/perf_table.py            # print the table
     python tools/perf_table.py --write    # replace it in README.md, between the markers
     python tools/perf_table.py --check    # exit 1 if README.md's table is not what the
-                                          # JSONs give
+                                          # JSONs give (2: README has no markers)
 
 ``--write`` and the default also list on stderr the results whose code has changed since
 (their commit differs from HEAD in ``jgranular/`` or ``benchmarks/``) or that record no
@@ -693,8 +693,13 @@ def main(argv=None, readme=README, results_dir=RESULTS):
     results = load_results(results_dir)
     block = render(results)
     readme = Path(readme)
+    try:
+        current = extract(readme.read_text())
+    except ValueError as e:
+        print(f"{readme}: {e}", file=sys.stderr)
+        return 2
     if args.check:
-        if extract(readme.read_text()) != block:
+        if current != block:
             print(f"{readme}: the performance table differs from benchmarks/results/*.json; "
                   "run `python tools/perf_table.py --write`", file=sys.stderr)
             return 1
