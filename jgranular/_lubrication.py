@@ -46,11 +46,13 @@ from jax import lax
 from . import _memory as mem
 from ._checks import is_concrete, leaf_values, scalar_dtype, scalar_leaf, spacing_slack
 from ._forces import _pytree
+from ._projection import isotonic_with_pools
 
 __all__ = ["Lubrication", "MAX_NEWTON"]
 
 MAX_NEWTON = 64  # Newton iterations per step at most (measured: 1–3 typical, ~20 at contacts)
 GROWTH = 30.0  # a gap grows at most by e^GROWTH in one Newton iteration (overshoot guard)
+ROWS = 4  # rows per iteration of the Thomas loops (measured on XLA:CPU; 8 is far slower)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -114,29 +116,34 @@ class Lubrication(mem.MemoryModel):
     def init(self, sys, force, S0, U0, outputs):
         q0 = gaps(sys, S0)
         G = jnp.zeros_like(q0)
+        active = jnp.isfinite(q0)
+        # ln q(0), carried (a log of n + 1 values costs about a Newton iteration's solve);
+        # +inf marks a side without a wall
+        log_q0 = jnp.where(active, jnp.log(jnp.where(active, q0, 1.0)), jnp.inf)
         keep_U, keep_G = mem.wants(outputs)
-        return (S0, G, U0, q0), (S0, U0 if keep_U else None, G if keep_G else None)
+        return (S0, G, U0, log_q0), (S0, U0 if keep_U else None, G if keep_G else None)
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
-        S, G, U_free, q0 = state
+        S, G, U_free, log_q0_inf = state
         keep_U, keep_G = mem.wants(outputs)
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
         Z = S + v
-        active = jnp.isfinite(q0)
-        log_q0 = jnp.log(jnp.where(active, q0, 1.0))
+        active = jnp.isfinite(log_q0_inf)
+        log_q0 = jnp.where(active, log_q0_inf, 0.0)
         # the free flight of the gaps, from the carried (exact, unresolvable) gaps
         qZ = jnp.where(active, jnp.exp(log_q0 + G / eps) + diff_op(v), 0.0)
         moving = h > 0  # padding steps of the driver have h = 0
         hs = jnp.where(moving, h, 1.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
-        G_start = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
-        G_new = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_start)
+        G_lim = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
+        G_new = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim, lax.stop_gradient(G))
         S_new = Z - hs * minv * diff_adj(G_new)
         S, G = jnp.where(moving, S_new, S), jnp.where(moving, G_new, G)
         U_free = U_free + dU
-        return (S, G, U_free, q0), (S, U_free if keep_U else None, G if keep_G else None)
+        return (S, G, U_free, log_q0_inf), (S, U_free if keep_U else None,
+                                           G if keep_G else None)
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, G = frames
@@ -195,11 +202,21 @@ def _residual(G, log_q0, qZ, minv, active, eps, h):
 
 def _adhesion_start(sys, Z, log_q0, active, eps, h):
     """G of the ε → 0 limit: the adhesion step P(Z) (walls by clipping), with G from its
-    multipliers on closed gaps and ε ln(q_P/q(0)) on open ones."""
-    P = jnp.clip(mem.project(sys, Z)[0], sys.lo, sys.hi)
+    multipliers on closed gaps and ε ln(q_P/q(0)) on open ones. Where Z is strictly in
+    order inside the walls, P(Z) = Z exactly, and the projection is skipped (the same G)."""
+    def ordered():
+        qP = jnp.where(active, gaps(sys, Z), 1.0)
+        return jnp.where(active, eps * (jnp.log(qP) - log_q0), 0.0)
+
+    return lax.cond(jnp.all(~active | (gaps(sys, Z) > 0)), ordered,
+                    lambda: _projected_start(sys, Z, log_q0, active, eps, h))
+
+
+def _projected_start(sys, Z, log_q0, active, eps, h):
+    P = jnp.clip(isotonic_with_pools(Z, sys.m)[0], sys.lo, sys.hi)  # mem.project's S
     qP = jnp.where(active, gaps(sys, P), 1.0)
     m = jnp.broadcast_to(sys.m, Z.shape)
-    C = jnp.concatenate([jnp.zeros((1,), Z.dtype), jnp.cumsum(m * (P - Z))]) / h
+    C = _cumsum(m * (P - Z)) / h
     # G_{k+1} − G_k = m_k (P_k − Z_k)/h; G = 0 at the first open gap right of a left wall
     free = (qP > 0) | ~active
     k = jnp.argmax(free.at[0].set(False))
@@ -209,15 +226,85 @@ def _adhesion_start(sys, Z, log_q0, active, eps, h):
     return jnp.where(active, jnp.where(qP > 0, eps * lq, G_adh), 0.0)
 
 
-def _newton(log_q0, qZ, minv, active, eps, h, G):
-    """Newton on the step's equation, row by row in exponential or logarithmic form."""
+def _cumsum(x):
+    """[0, x_0, x_0 + x_1, …] [n + 1]: one scalar scan (XLA:CPU's cumsum of n = 2000 costs
+    as much as ten of these)."""
+    def add(acc, xi):
+        acc = acc + xi
+        return acc, acc
+
+    zero = jnp.zeros((), x.dtype)
+    return jnp.concatenate([zero[None], lax.scan(add, zero, x)[1]])
+
+
+def thomas(dl, d, du, b):
+    """x [N] with (dl, d, du) x = b: Thomas' algorithm, no pivoting, in two scalar scans of
+    ``ROWS`` rows an iteration.
+
+    The Newton matrices here, diag(w) + hA with w ≥ 0 and A = D M⁻¹ Dᵀ, are symmetric
+    positive definite (semi-definite only when every gap is closed between two walls), and
+    elimination without pivoting is backward stable for them. On XLA:CPU this costs about
+    half of LAPACK's gtsv behind ``lax.linalg.tridiagonal_solve`` at N = 2000 (the loop's
+    scalar work is the floor; more than 4 rows an iteration compile to far slower code)."""
+    n, k = b.shape[0], ROWS
+    pad = -n % k
+
+    def rows(x, fill):
+        return jnp.concatenate([x, jnp.full((pad,), fill, x.dtype)]).reshape(-1, k)
+
+    def forward(carry, row):
+        c_prev, y_prev = carry
+        a, dd, c, r = row
+        cs, ys = [], []
+        for i in range(k):
+            inv = 1.0 / (dd[i] - a[i] * c_prev)
+            c_prev, y_prev = c[i] * inv, (r[i] - a[i] * y_prev) * inv
+            cs.append(c_prev)
+            ys.append(y_prev)
+        return (c_prev, y_prev), (jnp.stack(cs), jnp.stack(ys))
+
+    zero = jnp.zeros((), b.dtype)
+    _, (c, y) = lax.scan(forward, (zero, zero),
+                         (rows(dl, 0.0), rows(d, 1.0), rows(du, 0.0), rows(b, 0.0)))
+
+    def backward(x_next, row):
+        c, y = row
+        xs = [None] * k
+        for i in reversed(range(k)):
+            x_next = y[i] - c[i] * x_next
+            xs[i] = x_next
+        return x_next, jnp.stack(xs)
+
+    return lax.scan(backward, zero, (c, y), reverse=True)[1].reshape(-1)[:n]
+
+
+def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
+    """Newton on the step's equation, row by row in exponential or logarithmic form, from
+    the ε → 0 limit G_lim or the previous step's G_prev; (G, the number of iterations).
+
+    The start is G_prev where it is nearer the root (smaller residual, relative to its
+    terms) and no gap's G differs from the limit's by more than GROWTH·ε; the limit
+    otherwise. The limit is right where contacts are made, held or released at small ε
+    (from G_prev a gap released from deep contact would open only by e^GROWTH an
+    iteration); G_prev where ε is large (G is smooth in time: one iteration fewer at
+    ε = 1)."""
     dl, dA, du = _hA_bands(minv, active, h)
     tol = 0.01 * float(np.sqrt(np.finfo(qZ.dtype).eps))
 
-    def update(G):
+    def evaluate(G):
+        # the terms of the residual q − b at G and its size: relative to its terms, that is
+        # relative accuracy of every gap that is resolved, of hAG (the impulse) where the
+        # gap is below round-off
         lq = log_q0 + G / eps
         q = jnp.exp(lq)
-        b = qZ - _hA(G, minv, active, h)
+        hAG = _hA(G, minv, active, h)
+        b = qZ - hAG
+        scale = q + jnp.abs(hAG) + jnp.abs(qZ)
+        ratio = jnp.abs(q - b) / jnp.where(scale > 0, scale, 1.0)
+        ratio = jnp.where(jnp.isfinite(scale), ratio, jnp.inf)
+        return lq, q, b, scale, jnp.max(jnp.where(active, ratio, 0.0))
+
+    def update(G, lq, q, b, scale):
         # log form where the gap's exponential term matters at b (b/ε ≥ h A_jj); below it
         # the row is linear in G and b is a cancellation: its log would amplify round-off
         log_row = b > eps * dA
@@ -226,36 +313,33 @@ def _newton(log_q0, qZ, minv, active, eps, h, G):
         r = jnp.where(log_row, b * (lb - lq), b - q)
         r = jnp.where(active, r, -G)
         w = jnp.where(active, w, 0.0)
-        return lax.linalg.tridiagonal_solve(dl, dA + w, du, r[:, None])[:, 0]
-
-    def converged(G):
-        # the residual q − b against its terms: relative accuracy tol of every gap that is
-        # resolved, of hAG (the impulse) where the gap is below round-off
-        q = jnp.exp(log_q0 + G / eps)
-        hAG = _hA(G, minv, active, h)
-        res = jnp.abs(q + hAG - qZ)
-        scale = q + jnp.abs(hAG) + jnp.abs(qZ)
-        return jnp.all(~active | ((res <= tol * scale) & jnp.isfinite(scale)))
+        return thomas(dl, dA + w, du, r)
 
     def body(carry):
-        G, _, k = carry
+        G, lq, q, b, scale, _, _, k = carry
         # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
-        d = jnp.minimum(update(G), GROWTH * eps)
+        d = jnp.minimum(update(G, lq, q, b, scale), GROWTH * eps)
         # and never past q = e^600 (an iteration that has not converged stays finite)
         d = jnp.minimum(d, eps * (600.0 - log_q0) - G)
         # relative to each G_j, down to the round-off of the largest (closed gaps' G are
         # fixed by cancellations in b = q(Z) − hAG, to round-off of |G|)
         floor = 64 * np.finfo(G.dtype).eps * jnp.max(jnp.abs(G))
         err = jnp.max(jnp.abs(d) / (tol * (eps + jnp.abs(G)) + floor))
-        return G + d, err, k + 1
+        G = G + d
+        return (G, *evaluate(G), err, k + 1)
 
     def cond(carry):
-        G, err, k = carry
+        *_, misfit, err, k = carry
         # stop after a small update, or before one when the residual is already at tol
-        return (err > 1) & ~converged(G) & (k < MAX_NEWTON)
+        return (err > 1) & ~(misfit <= tol) & (k < MAX_NEWTON)
 
-    G, _, k = lax.while_loop(cond, body, (G, jnp.asarray(jnp.inf, G.dtype), 0))
-    return G, k
+    near = jnp.max(jnp.where(active, jnp.abs(G_lim - G_prev), 0.0)) <= GROWTH * eps
+    lim, prev = evaluate(G_lim), evaluate(G_prev)
+    warm = near & (prev[-1] < lim[-1])
+    start = jax.tree_util.tree_map(lambda u, v: jnp.where(warm, u, v), (G_prev, *prev),
+                                   (G_lim, *lim))
+    carry = lax.while_loop(cond, body, (*start, jnp.asarray(jnp.inf, qZ.dtype), 0))
+    return carry[0], carry[-1]
 
 
 def _tridiagonal_of(g, N, dtype):
@@ -268,18 +352,19 @@ def _tridiagonal_of(g, N, dtype):
     return dl, d, du
 
 
-def solve_gaps(log_q0, qZ, minv, active, eps, h, G_start):
-    """G^{n+1} of one step, differentiable by the implicit function theorem."""
+def solve_gaps(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
+    """G^{n+1} of one step, differentiable by the implicit function theorem (the starts
+    G_lim, G_prev carry no derivative)."""
     args = (log_q0, qZ, minv, active, eps, h)
 
     def f(G):
         return _residual(G, *args)
 
     def solve(_, G0):
-        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0)[0]
+        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0, G_prev)[0]
 
     def tangent_solve(g, y):
         dl, d, du = _tridiagonal_of(g, y.shape[0], y.dtype)
         return lax.linalg.tridiagonal_solve(dl, d, du, y[:, None])[:, 0]
 
-    return lax.custom_root(f, G_start, solve, tangent_solve)
+    return lax.custom_root(f, G_lim, solve, tangent_solve)
