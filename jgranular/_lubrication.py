@@ -21,8 +21,9 @@ condition of the strictly convex Φ(G) = Σ ε q(0) e^{G/ε} − G·q(Z) + (h/2)
 Hessian diag(q/ε) + hA is tridiagonal: O(n) per Newton iteration. As ε → 0 it becomes
 G ≤ 0, q ≥ 0, qG = 0 for S^{n+1} = P(Z): the adhesion step (asymptotic preserving).
 
-Newton starts from that limit (one projection: G from its multipliers on closed gaps and
-ε ln(q_P/q(0)) on open ones) and solves, row by row, the exponential form of the equation
+Newton starts from that limit, or from the previous G where that is nearer the root
+(``_newton``). The limit costs one projection, skipped when Z is strictly in order (G from
+its multipliers on closed gaps and ε ln(q_P/q(0)) on open ones). Newton solves, row by row, the exponential form of the equation
 (rows whose right-hand side b = q(Z) − hAG is ≤ 0: closing gaps, where it is linear in G) or
 its logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > 0, where the exponential form would
 overshoot by a factor b/q); both share the root, and the iteration matrix is still
