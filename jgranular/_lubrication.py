@@ -23,7 +23,8 @@ G ≤ 0, q ≥ 0, qG = 0 for S^{n+1} = P(Z): the adhesion step (asymptotic prese
 
 Newton starts from that limit, or from the previous G where that is nearer the root
 (``_newton``). The limit costs one projection, skipped when Z is strictly in order (G from
-its multipliers on closed gaps and ε ln(q_P/q(0)) on open ones). Newton solves, row by row, the exponential form of the equation
+its multipliers on closed gaps and ε ln(q_P/q(0)) on open ones). Newton solves, row by row,
+the exponential form of the equation
 (rows whose right-hand side b = q(Z) − hAG is ≤ 0: closing gaps, where it is linear in G) or
 its logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > 0, where the exponential form would
 overshoot by a factor b/q); both share the root, and the iteration matrix is still
@@ -65,7 +66,8 @@ class Lubrication(mem.MemoryModel):
     to its right (the right wall's gap for the last particle, 0 without one), so
     Σ_{j≤i} m_j (U_j − U_free,j) = Gamma[:, i] − G_left, and ``wall_reaction`` is
     (G_left, G_right), the G of the gaps to the walls (0 without a wall): the adhesion
-    model's wall convention, which it tends to as ε → 0 (Maury's γ for one particle). As ε → 0 the run converges to ``memory="adhesion"``. A scene with a zero gap
+    model's wall convention, which it tends to as ε → 0 (Maury's γ for one particle). As
+    ε → 0 the run converges to ``memory="adhesion"``. A scene with a zero gap
     (density ρ* somewhere, or a particle touching a wall) is refused: the force is infinite.
 
     >>> import jgranular as jg
