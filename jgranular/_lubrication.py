@@ -108,7 +108,8 @@ class Lubrication(mem.MemoryModel):
                 f"{i + 1} are {float(slack[i]):.3g} apart beyond the compressed spacing (density "
                 f"rho_max), where the lubrication force eps*dq/dt/q is infinite; start the scene "
                 f"below rho_max (e.g. two_blocks(..., density=0.99))")
-        sys_ = mem.system(scene)
+        with jax.ensure_compile_time_eval():  # concrete scene, maybe inside a jit trace
+            sys_ = mem.system(scene)
         S0 = X0 - np.asarray(sys_.Xt)
         for side, gap in (("left", S0[0] - float(sys_.lo)), ("right", float(sys_.hi) - S0[-1])):
             if gap <= tol:

@@ -79,11 +79,14 @@ class Scene:
 
     def __init__(self, m, X0, U0, rho_max=None, walls=None, *, project=False):
         if is_concrete(m, X0, U0, rho_max, walls):
-            m, X0, U0, rho_max = scene_arrays(m, X0, U0, rho_max)
-            walls = scene_walls(walls, X0.dtype)
-            if project:
-                X0 = _project(X0, m, rho_max, walls)
-            scene_values(m, X0, U0, rho_max, walls=walls)
+            # constants stay constants (and get checked) also when the Scene is built inside
+            # a jit trace
+            with jax.ensure_compile_time_eval():
+                m, X0, U0, rho_max = scene_arrays(m, X0, U0, rho_max)
+                walls = scene_walls(walls, X0.dtype)
+                if project:
+                    X0 = _project(X0, m, rho_max, walls)
+                scene_values(m, X0, U0, rho_max, walls=walls)
         else:  # traced: no value checks, but the same arrays and the same projection
             m, X0, U0 = jnp.asarray(m), jnp.asarray(X0), jnp.asarray(U0)
             rho_max = None if rho_max is None else jnp.asarray(rho_max)
