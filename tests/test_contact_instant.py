@@ -59,6 +59,7 @@ def test_contact_instant_is_bounded_and_right_after_it_is_right(n, dt, memory):
     assert np.min(exact.Gamma[2]) < -0.1  # the right limit is not trivial
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_the_right_limit_claim_does_fail_at_the_contact_instant():
     # the reason docs/model.md §5 restricts the right-limit claim: if every case here gave
     # the right limit, the restriction (and this test) would need revisiting

@@ -82,6 +82,7 @@ def test_two_processes_equal_one(tmp_path):
     assert np.min(np.abs(np.diff(np.asarray(X1)[:, -1], axis=0)).max(axis=-1)) > 1e-3
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_single_process_mesh_is_not_multi_process():
     # one process: batch_mesh() spans only local devices and takes the shard_map path
     mesh = jg.batch_mesh()

@@ -92,7 +92,7 @@ def check_exact(case, n, dt, memory):
 
 @pytest.mark.parametrize("n, dt, memory", [
     (n, dt, mem) for n, dt in DEFAULT_GRID for mem in ("adhesion", "lagrangian")
-    if n < 2000 or mem == "adhesion"  # N = 2000 lagrangian: in the slow grid only (compile time)
+    if n < 2000  # N = 2000: in the slow grid only (compile time)
 ])
 def test_paper_blocks_exact(n, dt, memory):
     check_exact("paper", n, dt, memory)

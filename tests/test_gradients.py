@@ -167,6 +167,7 @@ ALPHAS = jnp.array([0.5, 0.3, 0.8])
 T_STARS = jnp.array([1.0, 0.7, 1.3])
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_vmap_over_forces_equals_loop():
     loop = [frames(SCENE, jg.SwitchingForce(a, t)) for a, t in zip(ALPHAS, T_STARS, strict=True)]
     loop = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *loop)

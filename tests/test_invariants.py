@@ -112,6 +112,7 @@ def test_invariants_random_scenes(kind, memory, seed, p_congested):
         assert touch[0].sum() >= 10  # congested runs really are present at t = 0
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_some_scene_collides_and_lagrangian_gamma_can_be_positive():
     """Non-vacuity: the random scenes do collide, and for "lagrangian" Γ > 0 does occur
     (MODEL §5.1), so the adhesion-only Γ ≤ 0 check is not trivially true."""

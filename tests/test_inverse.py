@@ -70,6 +70,7 @@ def test_recovery_all_particles(scene, clean):
     assert res.scene is not None and res.scene_params == {} and res.scene_stderr == {}
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_recovery_tracers(scene):
     X = _observe(scene, jg.SwitchingForce(*TRUTH), 2, particles=TRACERS)
     res = _fit(scene, X, particles=TRACERS)

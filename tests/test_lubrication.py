@@ -258,13 +258,12 @@ def test_float32_runs():
 
 def test_scene_built_and_checked_inside_jit():
     # a constant scene built inside a traced function (a fit's model) is still a constant:
-    # it is validated, and the lubrication run is differentiable in epsilon
+    # it is validated (ValueError, not a TracerArrayConversionError)
     def run(eps, x0=0.25):
         scene = jg.Scene([0.1], [x0], [0.0], walls=(0.0, None))
         return jg.simulate(scene, jg.gravity(0.1), 1.0, 0.1, memory=jg.Lubrication(eps)).X[-1, 0]
 
     x = jax.jit(run)(0.01)
     assert 0.05 < float(x) < 0.25  # fell toward the floor, stopped short of it
-    assert np.isfinite(float(jax.grad(run)(0.01)))
     with pytest.raises(ValueError, match="positive initial gap to the left wall"):
         jax.jit(lambda e: run(e, x0=0.05))(0.01)

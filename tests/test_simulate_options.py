@@ -38,6 +38,7 @@ def test_checkpoint_rejects_bad_values():
         jg.simulate(SCENE, FORCE, 1.0, 0.1, checkpoint=0)
 
 
+@pytest.mark.slow  # default-suite time (measured 6-14 s each)
 def test_progress_prints_and_changes_nothing(capfd):
     a = jg.simulate(SCENE, FORCE, 3.0, 0.01, save_at=SAVE)
     b = jg.simulate(SCENE, FORCE, 3.0, 0.01, save_at=SAVE, progress=True)
