@@ -63,8 +63,10 @@ def _pav_accurate(y, w, start, with_weights=False):
     large as the data) with Kahan compensation (error a few eps), and corrects the mean by
     their ratio; elements that the kernel skips as pools of their own are exact already.
     Where the corrected means of two neighbouring pools come out of order (the kernel's
-    rounding split a near-tie), a second PAV pass over the pools merges them, so the result
-    stays exactly non-decreasing. A merge the kernel's rounding made wrongly (true means
+    rounding split a near-tie), the kernel runs again on the corrected means (constant on
+    the pools, so each pool is a run of units) and merges them, then once more with plain
+    running sums if a second near-tie is still out of order, so the result stays exactly
+    non-decreasing. A merge the kernel's rounding made wrongly (true means
     apart by less than its error) is not undone. float64 is returned exactly as the kernel
     computed it.
     """
@@ -89,12 +91,14 @@ def _pav_accurate(y, w, start, with_weights=False):
         m2, ids2, W2 = _pav.pav(S, w, start, with_weights=True, accurate=accurate)
         return (m2, ids2, W2) if with_weights else (m2, ids2)
 
-    out = (S, ids, *W)
-    out = lax.cond(inverted(S), lambda o: remerge(o, True), lambda o: o, out)
-    # the re-summed means of a second near-tie may still be out of order by round-off: the
-    # plain running sums then merge it (their means are ordered by construction)
-    out = lax.cond(inverted(out[0]), lambda o: remerge(o, False), lambda o: o, out)
-    S, ids, *W = out
+    def repair(out):
+        out = remerge(out, True)
+        # the re-summed means of a second near-tie may still be out of order by round-off:
+        # the plain running sums then merge it (their means are ordered by construction)
+        return lax.cond(inverted(out[0]), lambda o: remerge(o, False), lambda o: o, out)
+
+    # a step that needs no repair pays one comparison pass
+    S, ids, *W = lax.cond(inverted(S), repair, lambda o: o, (S, ids, *W))
     return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
 
 
