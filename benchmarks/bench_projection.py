@@ -209,7 +209,7 @@ def paired_ratios(fns, ref, rounds=15, min_time=0.01):
 
 def kernel_work(y, chunk=_pav._CHUNK):
     """(fraction of the chunks the kernel sees, its iterations / n) on ``y``, by the
-    criteria of ``_pav._serial_skip`` / ``_serial_units`` (numpy): below ``_UNITS_MIN`` every
+    criteria of ``_pav._serial_chunked`` (numpy): below ``_UNITS_MIN`` every
     element is an iteration, a descending chunk is one, and from ``_SKIP_MIN`` the clean
     chunks are none."""
     n = y.size

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _observables as obs
-from ._projection import block_mean, compressed_map, isotonic_with_pools
+from ._projection import block_mean, compressed_map, isotonic_with_pools, isotonic_with_starts
 from ._sums import segmented_cumsum
 
 __all__ = ["MemoryModel", "Pools", "System", "system"]
@@ -126,8 +126,7 @@ def wants(outputs):
 
 def project(sys, Z):
     """The projection of Z onto {lo ≤ S non-decreasing ≤ hi}: (S, :class:`Pools`)."""
-    S, ids = isotonic_with_pools(Z, sys.m)
-    starts = obs.starts_from_ids(ids)
+    S, starts = isotonic_with_starts(Z, sys.m)
     if not sys.walled:
         free = jnp.zeros((), bool)
         return S, Pools(starts, free, free)

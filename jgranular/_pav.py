@@ -56,20 +56,21 @@ blocks still to the right of it are only ever written at indices ``> e``, so a
 block's record stays valid while it is on the stack, and the reverse fill only
 overwrites records it has already consumed.
 
-Units and sorted-chunk skip (single system, no barriers)
---------------------------------------------------------
+Units and sorted chunks (single system, no barriers)
+----------------------------------------------------
 A simulation step projects the previous, sorted state plus a small displacement: most
 elements are pools of their own, and the congested blocks are compressed (their data
-descend).  The data are cut into chunks of 32 elements.  From 512 elements
-(``_serial_units``) a chunk that never rises enters the kernel as one *unit* (its mean and
-weight: the data rise at every pool boundary, so such a chunk lies inside one pool); from
-4096 (``_serial_skip``) the chunks that certainly are pools of their own (strictly
-increasing, above everything before, below everything after) are also found, vectorised,
-and left out: the kernel runs on the other chunks only (gathered into a buffer of one of two
-static capacities, with a dynamic loop length) and the pools are scattered back; with more
-than half of the chunks to regress element by element it runs the plain kernel.  Same pools;
-skipped elements come back exactly.  ``accurate=True`` (used below float64) re-sums each
-pool in the fill with Kahan compensation.
+descend).  From 512 elements (``_serial_chunked``) the data are cut into chunks of 32
+elements and classified by one vectorised reduction and two serial loops over the chunks.
+A chunk that never rises enters the kernel as one *unit* (its mean and weight: the data
+rise at every pool boundary, so such a chunk lies inside one pool); from 4096 elements a
+chunk that is certainly pools of its own (strictly increasing, above everything before,
+below everything after) also enters it as one unit, its first element standing for it,
+and gets its own values back exactly.  The kernel's loops look a slot's unit up from the
+chunk index, so its cost is one iteration per unit plus one per element of the other
+chunks; there is one loop nest, whatever the data.  Same pools as the plain kernel.
+``accurate=True`` (used below float64) re-sums each pool in the fill with Kahan
+compensation.
 
 Batched kernels
 ---------------
@@ -123,19 +124,49 @@ def _wr(a, i, v):
 # ---------------------------------------------------------------------------
 
 
-def _serial_build(y, w, start, row_len=None, length=None, jump=None):
+class _Units:
+    """Chunks of ``_CHUNK`` slots that the serial kernel takes as one element each.
+
+    ``code`` [r] int32 per chunk: 0 its slots are elements, 1 a unit that its first slot
+    stands for with its own value and weight, 2 a unit that stands for with the chunk's
+    ``mean`` and ``weight`` [r].  Looked up from the slot index inside the loops (a few
+    scalar ops; full-size jump and head arrays would cost passes over the data).
+    """
+
+    def __init__(self, code, mean, weight):
+        self.code, self.mean, self.weight = code, mean, weight
+
+    def read(self, y, w, i):
+        """(y, w, slots spanned) of the element or unit at slot i (a unit's first slot)."""
+        k = lax.shift_right_logical(i, _I32(_SHIFT))
+        cd = jnp.where((i & (_CHUNK - 1)) == 0, _rd(self.code, k), 0)
+        pooled = cd == 2
+        return (jnp.where(pooled, _rd(self.mean, k), _rd(y, i)),
+                jnp.where(pooled, _rd(self.weight, k), _rd(w, i)),
+                jnp.where(cd != 0, _I32(_CHUNK), _I32(1)))
+
+    def own(self, i):
+        """Whether slot i starts a unit that stands for its chunk with its own value."""
+        cd = _rd(self.code, lax.shift_right_logical(i, _I32(_SHIFT)))
+        return ((i & (_CHUNK - 1)) == 0) & (cd == 1)
+
+    def head(self, i):
+        """The first slot of the element or unit that slot i belongs to."""
+        unit = _rd(self.code, lax.shift_right_logical(i, _I32(_SHIFT))) != 0
+        return jnp.where(unit, i & ~(_CHUNK - 1), i)
+
+
+def _serial_build(y, w, start, row_len=None, length=None, units=None):
     """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
 
     ``start`` is None or a bool array of the same length (True: the element
     starts a new segment).  ``row_len`` (static int) adds a barrier at every
     multiple of it (concatenated rows).  ``length`` (traced int32, >= 1):
     only the first ``length`` elements are regressed (the rest of the buffers
-    is left as garbage).  ``jump`` (int32 [n], without barriers): the element at
-    i is a *unit* that stands for the slots i .. i + jump[i] − 1 (its y and w are
-    their mean and total weight; the other slots are never read), so the loop
-    takes one iteration per unit.  Returns the two buffers in the layout
-    described in the module docstring, with every final block but the last
-    recorded, and the first index, mean and weight of the last block.
+    is left as garbage).  ``units`` (a ``_Units``, without barriers): the loop
+    takes one iteration per unit (the unit's other slots are never read).  Returns the
+    two buffers in the layout described in the module docstring, with every final block
+    but the last recorded, and the first index, mean and weight of the last block.
     """
     n = y.shape[0]
     dt = y.dtype
@@ -178,8 +209,10 @@ def _serial_build(y, w, start, row_len=None, length=None, jump=None):
         sol = _wr(sol, f, W)
         sol = _wr(sol, e, S)  # after the W write: a one-element block keeps S
         bid = _wr(bid, e, f)
-        yi = _rd(y, i)
-        wi = _rd(w, i)
+        if units is None:
+            yi, wi, step = _rd(y, i), _rd(w, i), 1
+        else:
+            yi, wi, step = units.read(y, w, i)
         absorb = yi * W <= S  # mean(cur) >= y_i: pool (ties pool too)
         if barriers:
             if start is None:
@@ -201,13 +234,12 @@ def _serial_build(y, w, start, row_len=None, length=None, jump=None):
         f = jnp.where(absorb, f, i)
         # After a push, mean(top) < y_i, so merges only follow absorbs.
         f, S, W, St, Wt, ft, sol, bid = merge_loop(floor, (f, S, W, St, Wt, ft, sol, bid))
-        return i + (1 if jump is None else _rd(jump, i)), f, floor, S, W, St, Wt, ft, sol, bid
+        return i + step, f, floor, S, W, St, Wt, ft, sol, bid
 
     zero = jnp.zeros((), dt)
     i0 = _I32(0)
-    w0 = w[0]
-    carry = (_I32(1) if jump is None else jump[0], i0, i0, w0 * y[0], w0, zero, zero, i0,
-             jnp.zeros(n, dt), jnp.zeros(n, _I32))
+    y0, w0, i1 = (y[0], w[0], _I32(1)) if units is None else units.read(y, w, i0)
+    carry = (i1, i0, i0, w0 * y0, w0, zero, zero, i0, jnp.zeros(n, dt), jnp.zeros(n, _I32))
     carry = lax.while_loop(lambda c: c[0] < n_i, outer_body, carry)
     _, f, _, S, W, _, _, _, sol, bid = carry
     # The last block [f, n-1] is not recorded: it is handed to the fill as is.
@@ -221,8 +253,15 @@ def _kahan(s, c, x):
     return t, (t - s) - v
 
 
-def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, head=None):
+def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=None,
+                 starts=False, check=False):
     """Walk the recorded blocks right to left; write means and block ids (and pool weights).
+
+    With ``starts`` (static) the second buffer gets pool-start flags (1 at the first slot of
+    each pool, 0 elsewhere) instead of block ids.  ``check`` (accurate mode, no barriers):
+    also return whether two neighbouring re-summed means came out of order (a unit of code 1
+    counts with its own first and last values), found on the way instead of by a pass over
+    the result.
 
     ``f, m, W``: first index, mean and weight of the last block (not recorded
     in the buffers).  Block ids are written as 0, -1, -2, ... from the right
@@ -239,27 +278,26 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, head=N
     k·eps of the data's magnitude for a pool of k elements; the residuals are
     as small as the spread inside the pool and their compensated sum is off by
     a few eps of it.  ``length``: only the first ``length`` elements are filled.
-    ``head`` (int32 [n], the build's ``jump`` seen from the right): ``head[i]`` is
-    the first slot of the unit that slot i belongs to; only unit heads are read
-    and written (the caller broadcasts a unit's values over its slots).
+    ``units`` (the build's): only a unit's first slot is read and written (the caller
+    broadcasts a unit's values over its slots).
     """
     n = sol.shape[0]
     accurate = y is not None
 
     def first(e):  # the slot the walk over a block ending at e starts at
-        return e if head is None else _rd(head, e)
+        return e if units is None else units.head(e)
 
     def prev(i, f):  # the next slot to the left inside the block [f, .], or f - 1
-        return i - 1 if head is None else jnp.where(i > f, _rd(head, i - 1), f - 1)
+        return i - 1 if units is None else jnp.where(i > f, units.head(i - 1), f - 1)
 
     def block_body(c):
-        e, f, m, W, j, sol, bid, wsum = c
+        e, f, m, W, j, sol, bid, wsum, *order = c
         if accurate:
             def acc_body(c):
                 i, sw, cw, sr, cr = c
-                wi = _rd(w, i)
+                yi, wi = (_rd(y, i), _rd(w, i)) if units is None else units.read(y, w, i)[:2]
                 sw, cw = _kahan(sw, cw, wi)
-                sr, cr = _kahan(sr, cr, wi * (_rd(y, i) - m))
+                sr, cr = _kahan(sr, cr, wi * (yi - m))
                 return prev(i, f), sw, cw, sr, cr
 
             z = jnp.zeros((), sol.dtype)
@@ -267,12 +305,20 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, head=N
                                              (first(e), z, z, z, z))
             m = m + sr / sw
             W = sw
+            if check:  # the value to the right of this block, and whether one was out of order
+                right, bad = order
+                lo_v = hi_v = m
+                if units is not None:
+                    own = units.own(f)
+                    lo_v = jnp.where(own, _rd(y, f), m)
+                    hi_v = jnp.where(own, _rd(y, f + (_CHUNK - 1)), m)
+                order = [lo_v, bad | (hi_v > right)]
 
         def fill_body(c):
             i, sol, bid, wsum = c
             if with_weights:
                 wsum = _wr(wsum, i, W)
-            return prev(i, f), _wr(sol, i, m), _wr(bid, i, j), wsum
+            return prev(i, f), _wr(sol, i, m), _wr(bid, i, (i == f) if starts else j), wsum
 
         e, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= f, fill_body,
                                            (first(e), sol, bid, wsum))
@@ -283,15 +329,17 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, head=N
         S = _rd(sol, e)
         f = _rd(bid, e)
         W = jnp.where(f < e, _rd(sol, f), _rd(w, e))
-        return e, f, S / W, W, j - 1, sol, bid, wsum
+        return e, f, S / W, W, j - 1, sol, bid, wsum, *order
 
     # every element is written; ones, not zeros: a second zeros broadcast would be merged with
     # the one that initialised sol, and XLA would then copy it to get two buffers
     wsum = jnp.ones(n if with_weights else 1, sol.dtype)
     e0 = _I32(n - 1) if length is None else length - 1
-    carry = (e0, f, m, W, _I32(0), sol, bid, wsum)
-    _, _, _, _, _, sol, bid, wsum = lax.while_loop(lambda c: c[0] >= 0, block_body, carry)
-    return (sol, bid, wsum) if with_weights else (sol, bid)
+    order = [jnp.asarray(jnp.inf, sol.dtype), jnp.zeros((), bool)] if check else []
+    carry = (e0, f, m, W, _I32(0), sol, bid, wsum, *order)
+    _, _, _, _, _, sol, bid, wsum, *order = lax.while_loop(lambda c: c[0] >= 0, block_body,
+                                                           carry)
+    return (sol, bid, *([wsum] if with_weights else []), *order[1:])
 
 
 def _serial_flat(y, w, start, row_len=None, with_weights=False, accurate=False):
@@ -304,163 +352,207 @@ def _serial_flat(y, w, start, row_len=None, with_weights=False, accurate=False):
     return _serial_fill(sol, bid, w, f, m, W, with_weights, y if accurate else None)
 
 
-# Chunks of _CHUNK elements (``_serial_skip``): from _UNITS_MIN elements the descending
-# chunks enter the kernel as units, from _SKIP_MIN the clean chunks are also left out of it
-# (static choices, by shape; benchmarks/bench_projection.py times the paths).
+# Chunks of _CHUNK elements (``_serial_chunked``): from _UNITS_MIN elements the descending
+# chunks enter the kernel as units, from _SKIP_MIN the clean chunks too (static choices, by
+# shape; benchmarks/bench_projection.py times the paths).
 _CHUNK = 32
+_SHIFT = 5  # log2(_CHUNK)
 _UNITS_MIN = 512
 _SKIP_MIN = 4096
-# The compacted kernel's buffer holds a fraction of the chunks (static sizes, one branch
-# each); more than half of the chunks regressed element by element run the plain kernel.
-_SKIP_SMALL = 1 / 4
-_SKIP_PLAIN = 1 / 2
 
 
 def _chunks(y, w):
-    """The data as [r, _CHUNK] rows (edge padded, padding of weight 1) and each chunk's
-    classification: (Y, Wp, pad, inc, desc) with inc strictly increasing and desc
-    non-increasing (never the padded chunk: its padding would count in a unit)."""
+    """The data as [r, _CHUNK] rows (edge padded, padding of weight 1) and the padding
+    (edge padding: the repeated last value is a tie, so a padded chunk is never clean)."""
     n = y.shape[0]
     c = _CHUNK
     r = -(-n // c)
     pad = r * c - n
-    # edge padding: the repeated last value is a tie, so a padded chunk is never clean
     Y = jnp.pad(y, (0, pad), mode="edge").reshape(r, c)
     Wp = jnp.pad(w, (0, pad), constant_values=1).reshape(r, c)
-    rises = jnp.sum(Y[:, 1:] > Y[:, :-1], axis=1, dtype=_I32)
-    desc = rises == 0
-    if pad:
-        desc = desc & (jnp.arange(r) < r - 1)
-    return Y, Wp, pad, rises == c - 1, desc
+    return Y, Wp, pad
 
 
-def _kernel_rows(Yk, Wk, unit, length, with_weights, accurate):
+def _chunk_stats(Y, Wp):
+    """Per chunk [r]: (rises, min, max, total weight, Σ w·(y − y_first)).
+
+    One variadic reduction (one pass over the data with five accumulators; five separate
+    reductions of XLA:CPU cost about twice as much).  The results must be consumed by a
+    loop (``_classify``): fused into a consumer over the elements, the reductions would be
+    recomputed for every element.
+    """
+    r = Y.shape[0]
+    up = jnp.concatenate([jnp.zeros((r, 1), _I32), (Y[:, 1:] > Y[:, :-1]).astype(_I32)], axis=1)
+
+    def combine(a, b):
+        return (a[0] + b[0], jnp.minimum(a[1], b[1]), jnp.maximum(a[2], b[2]), a[3] + b[3],
+                a[4] + b[4])
+
+    z = jnp.zeros((), Y.dtype)
+    inf = jnp.asarray(jnp.inf, Y.dtype)
+    return lax.reduce((up, Y, Y, Wp, Wp * (Y - Y[:, :1])), (_I32(0), inf, -inf, z, z),
+                      combine, (1,))
+
+
+def _classify(Y, Wp, pad, clean):
+    """Each chunk's part in the kernel: [r] arrays (code, clean chunks before it, the
+    chunk's mean and weight), ``code`` as in ``_Units``.
+
+    *Pooled* (code 2): the chunk never rises (not the padded chunk, whose padding would
+    count); *clean* (code 1, only with ``clean``): it rises throughout, its first element
+    lies above the maximum of everything before it and its last below the minimum of
+    everything after it.  Serial loops over the chunks (hoisted kernels; XLA:CPU runs a
+    cumulative max/min as a reduce-window, several times slower): the running minimum
+    from the right, then the running maximum, the codes, the count and the means from the
+    left (materialised: what the per-element passes read).
+    """
+    r, c = Y.shape
+    rises, lo, hi, wsum, dev = _chunk_stats(Y, Wp)
+    first, last = Y[:, 0], Y[:, -1]
+    big = jnp.asarray(jnp.inf, Y.dtype)
+    if clean:
+        def sweep(s):
+            j, mn, right = s
+            j = j - 1
+            return j, jnp.minimum(mn, _rd(lo, j)), _wr(right, j, mn)  # min after chunk j
+
+        right = lax.while_loop(lambda s: s[0] > 0, sweep, (_I32(r), big, jnp.empty_like(lo)))[2]
+    last_full = _I32(r - 1 if pad else r)  # chunks below this index are not padded
+
+    def flags(s):
+        i, mx, k, code, before, mean, weight = s
+        ri = _rd(rises, i)
+        pooled = (ri == 0) & (i < last_full)
+        if clean:
+            cl = (ri == c - 1) & (mx < _rd(first, i)) & (_rd(last, i) < _rd(right, i))
+            mx = jnp.maximum(mx, _rd(hi, i))
+        else:
+            cl = jnp.zeros((), bool)
+        wi = _rd(wsum, i)
+        cd = jnp.where(pooled, _I32(2), cl.astype(_I32))
+        return (i + 1, mx, k + cl.astype(_I32), _wr(code, i, cd), _wr(before, i, k),
+                _wr(mean, i, _rd(first, i) + _rd(dev, i) / wi), _wr(weight, i, wi))
+
+    out = lax.while_loop(lambda s: s[0] < r, flags,
+                         (_I32(0), -big, _I32(0), jnp.empty(r, _I32), jnp.empty(r, _I32),
+                          jnp.empty_like(wsum), jnp.empty_like(wsum)))
+    return out[3:]
+
+
+def _kernel_rows(Yk, Wk, unit, length, with_weights, accurate, code=None, means=None,
+                 starts=False, check=False):
     """The serial kernel on rows [cap, _CHUNK] of chunks in order, up to ``length``
-    elements, the rows flagged ``unit`` [cap] as one unit each (their mean and weight).
+    elements, the rows flagged ``unit`` [cap] as one unit each: its first slot stands for
+    it with the chunk's mean and total weight.
 
-    Returns (solution, block ids from 0, [pool weights]) as [cap, _CHUNK] arrays, a unit's
-    values spread over its row.
+    ``code`` and ``means`` ((mean, weight) [cap]), if the caller has them, replace
+    ``unit`` (see ``_Units``).  Returns (solution, block ids from 0 (``starts``: pool-start
+    flags as int32), [pool weights], [with ``check``: ``_serial_fill``'s flag]) as
+    [cap, _CHUNK] arrays with a unit's values at its first slot only (``_spread`` copies
+    them over its row).
     """
     cap, c = Yk.shape
-    col = jnp.arange(c, dtype=_I32)
-    unit = unit[:, None]
-    head0 = unit & (col[None, :] == 0)
-    # a unit: the chunk's total weight and its mean about its first element (round-off
-    # relative to the spread in the chunk)
-    wsum_k = jnp.sum(Wk, axis=1, keepdims=True)
-    mean_k = Yk[:, :1] + jnp.sum(Wk * (Yk - Yk[:, :1]), axis=1, keepdims=True) / wsum_k
-    yc = jnp.where(head0, mean_k, Yk).reshape(-1)
-    wc = jnp.where(head0, wsum_k, Wk).reshape(-1)
-    slot = jnp.arange(cap * c, dtype=_I32).reshape(cap, c)
-    jump = jnp.where(head0, c, 1).reshape(-1)
-    head = jnp.where(unit, slot[:, :1], slot).reshape(-1)
+    if code is None:
+        _, _, _, wsum_k, dev = _chunk_stats(Yk, Wk)
+        means = (Yk[:, 0] + dev / wsum_k, wsum_k)
+        code = jnp.where(unit, 2, 0).astype(_I32)
+    units = _Units(code, *means)
+    y, w = Yk.reshape(-1), Wk.reshape(-1)
     # length 1 when nothing is kept: the build then does nothing, the fill writes nothing
-    sol, bid, f, m, W = _serial_build(yc, wc, None, length=jnp.maximum(length, 1), jump=jump)
-    sol, bid, *wsum = _serial_fill(sol, bid, wc, f, m, W, with_weights,
-                                   yc if accurate else None, length=length, head=head)
-
-    def spread(a):  # a unit's values (at its head) over its chunk
-        a = a.reshape(cap, c)
-        return jnp.where(unit, a[:, :1], a)
-
-    return (spread(sol), spread(bid - bid[0]), *(spread(v) for v in wsum))
+    sol, bid, f, m, W = _serial_build(y, w, None, length=jnp.maximum(length, 1), units=units)
+    sol, bid, *rest = _serial_fill(sol, bid, w, f, m, W, with_weights,
+                                   y if accurate else None, length=length, units=units,
+                                   starts=starts, check=check)
+    return (sol.reshape(cap, c), (bid if starts else bid - bid[0]).reshape(cap, c),
+            *(v.reshape(cap, c) for v in rest[:int(with_weights)]), *rest[int(with_weights):])
 
 
-def _serial_units(y, w, with_weights, accurate):
-    """``_serial_single`` without barriers, the descending chunks as units (see
-    ``_serial_skip``), every other chunk element by element: for sizes where the vectorised
-    passes that find the clean chunks cost more than the elements they would save."""
-    n = y.shape[0]
-    Y, Wp, _, _, desc = _chunks(y, w)
-    out = _kernel_rows(Y, Wp, desc, jnp.asarray(n, _I32), with_weights, accurate)
-    return tuple(a.reshape(-1)[:n] for a in out)
+def _spread(unit, a):
+    """A unit's value (at its first slot) over its row: [r, c]."""
+    return jnp.where(unit[:, None], a[:, :1], a)
 
 
-def _serial_skip(y, w, with_weights, accurate):
-    """``_serial_single`` without barriers, the serial kernel run only on what the data
-    leave undecided, one iteration per chunk where a chunk must be one pool.
+def _serial_chunked(y, w, with_weights, accurate, clean=True, starts=False, check=False):
+    """``_serial_single`` without barriers, one kernel iteration per chunk where a chunk
+    must lie inside one pool or be pools of its own.
 
     The data are cut into chunks of ``_CHUNK`` elements, and each chunk is classified by
-    vectorised tests:
+    vectorised tests (``_chunk_stats``):
 
     - *descending* (non-increasing, ``y[i+1] <= y[i]`` throughout): the chunk lies inside
       one pool.  A pool boundary between i and i + 1 needs ``y[i+1] > y[i]`` (the last
       element of a pool is at most its mean, the first of the next at least its own, and
       the means increase), so the chunk enters the kernel as one *unit*: its mean and
       total weight, one iteration instead of ``_CHUNK``.
-    - *clean*: strictly increasing, its first element above every element before it and
-      its last below every element after it (chunk maxima and minima, and a cumulative
-      max / min over the chunks).  A pool's mean lies between its elements, so no pool can
-      reach into a clean chunk: each of its elements is its own pool, and leaving them out
-      changes no other pool (their optimality conditions do not involve it).  Ties are
-      never clean (PAV pools them).
+    - *clean* (with ``clean``): strictly increasing, its first element above every element
+      before it and its last below every element after it (``_bounds``).  A pool's mean
+      lies between its elements, so no pool can reach into a clean chunk: each of its
+      elements is its own pool.  It too enters the kernel as one unit, its first element
+      (value and weight) standing for the chunk: the unit is compared with the block
+      before it exactly as that element would be, and every block after it has a mean
+      above the chunk's last element, so it merges with nothing, as its elements would
+      not, and no other pool changes.  Its elements then get their own values back
+      (exactly) and a pool id each.  Ties are never clean (PAV pools them).
     - otherwise the chunk enters the kernel element by element.
 
-    The chunks that are not clean are gathered, in order, into a buffer of one of two
-    static capacities (a ``lax.switch``) that the serial kernel regresses up to its dynamic
-    length, and scattered back over the clean values; more than ``_SKIP_PLAIN`` of the
-    chunks to regress element by element run the plain kernel on the whole data.  A step's
-    data are the previous, sorted state plus a small displacement: free particles are
-    clean chunks, a congested block that is compressed is a run of descending chunks, so the
-    cost is a few vectorised passes plus the kernel over the edges of the congested blocks
-    (``benchmarks/bench_projection.py``: the stepper's data).  Same pools as the plain
-    kernel; clean elements come back exactly, the others to round-off.
+    A step's data are the previous, sorted state plus a small displacement: free particles
+    are clean chunks, a congested block that is compressed is a run of descending chunks,
+    so the cost is a few vectorised passes plus the kernel over the edges of the congested
+    blocks (``benchmarks/bench_projection.py``: the stepper's data).  Same pools as the
+    plain kernel; the means to round-off.  ``starts``: pool-start flags (bool) instead of
+    block ids; ``check``: the fill's order flag last (see ``_serial_fill``).
     """
     n = y.shape[0]
     c = _CHUNK
-    Y, Wp, pad, inc, desc = _chunks(y, w)
-    r = Y.shape[0]
-    chunk = jnp.arange(r, dtype=_I32)
-    inf = jnp.full((1,), jnp.inf, y.dtype)
-    left = jnp.concatenate([-inf, lax.cummax(jnp.max(Y, axis=1))[:-1]])  # max before
-    right = jnp.concatenate([lax.cummin(jnp.min(Y, axis=1), reverse=True)[1:], inf])
-    kept = ~(inc & (left < Y[:, 0]) & (Y[:, -1] < right))
-    kc = jnp.cumsum(kept, dtype=_I32) - kept  # kept chunks before each chunk
-    nk = kc[-1] + kept[-1]
-    n_elem = jnp.sum(kept & ~desc, dtype=_I32)  # kept chunks regressed element by element
-    length = nk * c - pad * kept[-1]  # the padded last chunk, if kept, is the last one
-    col = jnp.arange(c, dtype=_I32)
-
-    def compacted(cap):
-        def run(_):
-            # kept chunk indices in order; r (dropped by the scatters) past the last
-            rows = jnp.full(cap, r, _I32).at[jnp.where(kept, kc, cap)].set(
-                chunk, mode="drop", unique_indices=True)
-            sol, cbid, *wsum = _kernel_rows(
-                Y.at[rows].get(mode="clip"), Wp.at[rows].get(mode="clip"),
-                desc.at[rows].get(mode="fill", fill_value=False), length, with_weights,
-                accurate)
-            # pool ids: (clean elements before, each its own pool) + (kept pools before);
-            # a clean chunk starts one after the last kept pool before it
-            base = jnp.where(kc > 0, cbid[jnp.clip(kc - 1, 0, cap - 1), c - 1] + 1, 0)
-            ids = ((chunk - kc) * c + base)[:, None] + col[None, :]
-            kept_ids = ((rows - jnp.arange(cap, dtype=_I32)) * c)[:, None] + cbid
-
-            def put(full, part):  # the kept chunks' rows of the buffer, over the clean
-                return full.at[rows].set(part, mode="drop", unique_indices=True,
-                                         indices_are_sorted=True)
-
-            out = (put(Y, sol), put(ids, kept_ids))
-            if with_weights:
-                out += (put(Wp, wsum[0]),)
-            return tuple(a.reshape(-1)[:n] for a in out)
-        return run
-
-    def plain(_):
-        return _serial_single(y, w, None, with_weights, accurate, skip=False)
-
-    small = max(1, -(-int(_SKIP_SMALL * r * 1e6) // 1000000))
-    branch = jnp.where(nk <= small, 0, jnp.where(n_elem <= _SKIP_PLAIN * r, 1, 2))
-    return lax.switch(branch, [compacted(small), compacted(r), plain], None)
+    Y, Wp, pad = _chunks(y, w)
+    code, before, mean, weight = _classify(Y, Wp, pad, clean)
+    sol, ids, *wsum = _kernel_rows(Y, Wp, None, jnp.asarray(n, _I32), with_weights, accurate,
+                                   code, (mean, weight), starts, check)
+    order = wsum[int(with_weights):]
+    wsum = wsum[:int(with_weights)]
+    unit = (code != 0)[:, None]
+    col = jnp.arange(c, dtype=_I32)[None, :]
+    sol = jnp.where(unit, sol[:, :1], sol)
+    wsum = [jnp.where(unit, v[:, :1], v) for v in wsum]
+    if starts:  # a unit's pool can only start at its first slot
+        ids = jnp.where(unit, (col == 0) & (ids[:, :1] != 0), ids != 0)
+    else:
+        ids = jnp.where(unit, ids[:, :1], ids)
+    if clean:
+        # a clean chunk is one pool in the kernel and c pools here, exactly its own values
+        is_clean = (code == 1)[:, None]
+        sol = jnp.where(is_clean, Y, sol)
+        wsum = [jnp.where(is_clean, Wp, v) for v in wsum]
+        if starts:
+            ids = ids | is_clean
+        else:
+            ids = ids + (c - 1) * before[:, None] + jnp.where(is_clean, col, 0)
+    return (*(a.reshape(-1)[:n] for a in (sol, ids, *wsum)), *order)
 
 
-def _serial_single(y, w, start, with_weights, accurate=False, skip=True):
-    if skip and start is None and y.shape[0] >= _SKIP_MIN:
-        return _serial_skip(y, w, with_weights, accurate)
+def _serial_single(y, w, start, with_weights, accurate=False, skip=True, starts=False,
+                   check=False):
+    """One system: (solution, block ids from 0 or, with ``starts``, pool-start flags
+    [, pool weights] [, with ``check`` (accurate, no barriers): whether the solution
+    decreases somewhere])."""
     if skip and start is None and y.shape[0] >= _UNITS_MIN:
-        return _serial_units(y, w, with_weights, accurate)
+        out = _serial_chunked(y, w, with_weights, accurate, clean=y.shape[0] >= _SKIP_MIN,
+                              starts=starts, check=check and accurate)
+        return out + ((_decreases(out[0]),) if check and not accurate else ())
     sol, bid, *wsum = _serial_flat(y, w, start, with_weights=with_weights, accurate=accurate)
-    return (sol, bid - bid[0], *wsum)
+    out = (sol, _starts(bid) if starts else bid - bid[0], *wsum)
+    return out + ((_decreases(sol),) if check else ())
+
+
+def _decreases(sol):
+    """Whether ``sol`` [..., n] decreases somewhere (per row)."""
+    return jnp.any(sol[..., 1:] < sol[..., :-1], axis=-1)
+
+
+def _starts(ids):
+    """Pool-start flags [..., n] from block ids."""
+    first = jnp.ones(ids.shape[:-1] + (1,), bool)
+    return jnp.concatenate([first, ids[..., 1:] != ids[..., :-1]], axis=-1)
 
 
 def _serial_rows(y, w, start, with_weights, accurate=False):
@@ -648,12 +740,12 @@ def _batched_fn(method, barriers, with_weights, accurate=False):
 
 
 @functools.cache
-def _core(barriers, with_weights, accurate=False):
+def _core(barriers, with_weights, accurate=False, starts=False, check=False):
     """custom_vmap'd single-system kernel: ``fn(y, w)`` or ``fn(y, w, start)``."""
 
     def raw(*args):
         return _serial_single(args[0], args[1], args[2] if barriers else None, with_weights,
-                              accurate)
+                              accurate, starts=starts, check=check)
 
     fn = jax.custom_batching.custom_vmap(raw)
 
@@ -667,6 +759,10 @@ def _core(barriers, with_weights, accurate=False):
         shape = (axis_size, args[0].shape[-1])
         args = [_bcast(a, b, shape) for a, b in zip(args, in_batched, strict=True)]
         out = _batched_fn("auto", barriers, with_weights, accurate)(*args)
+        if starts:
+            out = (out[0], _starts(out[1]), *out[2:])
+        if check:
+            out = (*out, _decreases(out[0]))
         return out, (True,) * len(out)
 
     return fn
@@ -703,7 +799,7 @@ def _prepare(y, w, start, ndim):
     return y.astype(cdt), w.astype(cdt), start, out_dt
 
 
-def pav(y, w, start=None, *, with_weights=False, accurate=False):
+def pav(y, w, start=None, *, with_weights=False, accurate=False, starts=False, check=False):
     """Weighted L2 isotonic (non-decreasing) regression by pool-adjacent-violators.
 
     Solves ``min_x sum_i w_i (x_i - y_i)^2`` subject to ``x`` non-decreasing
@@ -723,6 +819,12 @@ def pav(y, w, start=None, *, with_weights=False, accurate=False):
         of k elements is off by up to k·eps of the data's magnitude.  The means
         of two neighbouring pools may then come out of order by round-off (a
         near-tie the build's rounding split): the caller merges those.
+      starts: return pool-start flags (bool ``[n]``, True at the first element of each
+        pool) instead of block ids: what a stepper needs, one pass over the data cheaper
+        on the path for large unsegmented data.
+      check: also return (last) whether the solution decreases somewhere (only without
+        ``start``): the accurate mode's caller repairs that; on the path for large data the
+        kernel finds it on the way.
 
     Returns:
       ``(solution, block_id)``: ``solution`` ``[n]`` with ``y``'s dtype;
@@ -743,21 +845,24 @@ def pav(y, w, start=None, *, with_weights=False, accurate=False):
     batched kernel, see ``pav_batched``.
     """
     y, w, start, out_dt = _prepare(y, w, start, 1)
+    if check and start is not None:
+        raise ValueError("pav: check is only for data without start")
     if y.shape[0] == 0:
-        out = (y.astype(out_dt), jnp.zeros(0, _I32), w)
+        out = (y.astype(out_dt), jnp.zeros(0, bool if starts else _I32),
+               *([w] if with_weights else []), *([jnp.zeros((), bool)] if check else []))
     else:
-        out = _pav_jit(y, w, start, bool(with_weights), bool(accurate))
-    out = (out[0].astype(out_dt),) + tuple(out[1:])
-    return out if with_weights else out[:2]
+        out = _pav_jit(y, w, start, bool(with_weights), bool(accurate), bool(starts),
+                       bool(check))
+    return (out[0].astype(out_dt),) + tuple(out[1:])
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _pav_jit(y, w, start, with_weights, accurate):
+@functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
+def _pav_jit(y, w, start, with_weights, accurate, starts, check):
     # One compiled program per shape also for eager calls (un-jitted, the
     # loops and the ops around them would be dispatched one by one).
     if start is None:
-        return _core(False, with_weights, accurate)(y, w)
-    return _core(True, with_weights, accurate)(y, w, start)
+        return _core(False, with_weights, accurate, starts, check)(y, w)
+    return _core(True, with_weights, accurate, starts)(y, w, start)
 
 
 def pav_batched(y, w, start=None, method="auto"):

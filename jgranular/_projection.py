@@ -49,10 +49,11 @@ def block_mean(y, w, ids):
     return ref + (_segment_sum(w * (y - ref), ids) / W)[ids]
 
 
-def _pav_accurate(y, w, start, with_weights=False):
+def _pav_accurate(y, w, start, with_weights=False, starts=False):
     """``_pav.pav``; below float64, each pool's mean and weight re-summed accurately.
 
-    Returns ``(S, ids)``, and with ``with_weights`` each element's pool weight ``W`` too.
+    Returns ``(S, ids)`` (``starts``: pool-start flags instead of ids), and with
+    ``with_weights`` each element's pool weight ``W`` too.
 
     The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
     once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
@@ -75,9 +76,12 @@ def _pav_accurate(y, w, start, with_weights=False):
     if jnp.finfo(out_dtype).bits < 32:  # float16, bfloat16: the kernel and this in float32
         y, w = y.astype(jnp.float32), w.astype(jnp.float32)
     low = jnp.finfo(y.dtype).bits < 64 and n > 0
-    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights, accurate=low)
+    check = low and start is None  # the kernel finds the inversions on the way
+    S, ids, *W = _pav.pav(y, w, start, with_weights=with_weights, accurate=low, starts=starts,
+                          check=check)
     if not low:
         return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
+    bad = W.pop() if check else None
     seg = (jnp.zeros(n, bool) if start is None else start).at[0].set(True)
 
     def inverted(S):  # S is constant inside a pool: a decrease not at a barrier
@@ -86,19 +90,23 @@ def _pav_accurate(y, w, start, with_weights=False):
     def remerge(out, accurate):
         # the PAV of the corrected means, element by element: constant on the pools (the
         # kernel takes a chunk inside a pool as one unit, and most chunks are already in
-        # order), so only the pools out of order merge
+        # order), so only the pools out of order merge; with the order flag where it is
+        # free (a re-summed mean may again come out of order)
         S = out[0]
-        m2, ids2, W2 = _pav.pav(S, w, start, with_weights=True, accurate=accurate)
-        return (m2, ids2, W2) if with_weights else (m2, ids2)
+        m2, ids2, W2, *bad = _pav.pav(S, w, start, with_weights=True, accurate=accurate,
+                                      starts=starts, check=check and accurate)
+        return ((m2, ids2, W2) if with_weights else (m2, ids2)), (bad or [None])[0]
 
     def repair(out):
-        out = remerge(out, True)
+        out, bad = remerge(out, True)
         # the re-summed means of a second near-tie may still be out of order by round-off:
         # the plain running sums then merge it (their means are ordered by construction)
-        return lax.cond(inverted(out[0]), lambda o: remerge(o, False), lambda o: o, out)
+        return lax.cond(inverted(out[0]) if bad is None else bad,
+                        lambda o: remerge(o, False)[0], lambda o: o, out)
 
-    # a step that needs no repair pays one comparison pass
-    S, ids, *W = lax.cond(inverted(S), repair, lambda o: o, (S, ids, *W))
+    # a step that needs no repair pays at most one comparison pass
+    S, ids, *W = lax.cond(inverted(S) if bad is None else bad, repair, lambda o: o,
+                          (S, ids, *W))
     return (S.astype(out_dtype), ids, *(v.astype(out_dtype) for v in W))
 
 
@@ -117,6 +125,24 @@ def _isotonic_jvp(primals, tangents):
     W = jnp.where(W > 0, W, jnp.ones_like(W))
     dS = _segment_sum(w * dy + dw * (y - S), ids)[ids] / W
     return (S, ids), (dS, np.zeros(ids.shape, dtype=jax.dtypes.float0))
+
+
+@jax.custom_jvp
+def _isotonic_with_starts(y, w):
+    return _pav_accurate(y, w, None, starts=True)
+
+
+@_isotonic_with_starts.defjvp
+def _isotonic_starts_jvp(primals, tangents):
+    (S, ids), (dS, _) = _isotonic_jvp((*primals, None), (*tangents, None))
+    return (S, _pav._starts(ids)), (dS, np.zeros(ids.shape, dtype=jax.dtypes.float0))
+
+
+def isotonic_with_starts(y, w):
+    """``isotonic_with_pools`` without barriers, the pools as start flags: ``(S [n],
+    starts bool [n])``, True at the first element of each pool (what a step needs; on
+    large data one pass cheaper than block ids)."""
+    return _isotonic_with_starts(y, w)
 
 
 def isotonic_with_pools(y, w, start=None):

@@ -157,6 +157,40 @@ def test_float32_projection_near_tie_is_merged_and_exactly_monotone():
     assert np.max(np.abs(S - ref)) <= allowed
 
 
+def test_float32_near_tie_found_by_the_kernel_on_the_stepper_path():
+    # the same near-tie without barriers (the stepper's call): the kernel's fill reports the
+    # inversion of the re-summed means itself (no pass over the result), and the repair
+    # merges them
+    from jgranular import _pav
+    from jgranular._projection import isotonic_with_starts
+
+    n = N_BIG - 1
+    y = np.linspace(0.1124, 0.1024, n).astype(np.float32)
+    w = np.full(n, 1.0 / n, np.float32)
+    true = np.average(y.astype(np.float64), weights=w.astype(np.float64))
+    kernel = float(jax.jit(_pav.pav)(jnp.asarray(y), jnp.asarray(w))[0][0])
+    assert kernel != true  # the running sum over the units is off
+    lo, hi = sorted((kernel, true))
+    y2 = np.append(y, np.float32(0.5 * (lo + hi))).astype(np.float32)
+    w2 = np.append(w, w[0]).astype(np.float32)
+    y2j, w2j = jnp.asarray(y2), jnp.asarray(w2)
+    flagged = bool(_pav.pav(y2j, w2j, accurate=True, check=True)[-1])
+    S_raw = np.asarray(_pav.pav(y2j, w2j, accurate=True)[0])
+    assert flagged == bool(np.any(np.diff(S_raw) < 0))  # the flag is the truth
+    assert flagged == (kernel < true)  # kept apart by the kernel: re-summed, out of order
+    S, starts = (np.asarray(a) for a in isotonic_with_starts(y2j, w2j))
+    ref = scipy_isotonic(y2.astype(np.float64), weights=w2.astype(np.float64)).x
+    assert np.all(np.diff(S) >= 0)
+    ulps = 16 * float(np.spacing(np.float32(true)))
+    allowed = ulps if kernel <= true else abs(kernel - true) + ulps
+    assert np.max(np.abs(S - ref)) <= allowed
+    # S constant on each pool, a pool starts wherever S changes (two pools may round to the
+    # same value)
+    assert np.all(starts[1:][np.diff(S) != 0]) and starts[0]
+    ids = np.cumsum(starts) - 1
+    assert np.all(np.diff(S)[ids[1:] == ids[:-1]] == 0)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_float32_projection_matches_scipy_with_segments_and_ties(seed):
     rng = np.random.default_rng(seed)

@@ -503,13 +503,13 @@ def _kept(y):
     return 1 - np.mean(_clean_chunks(y))
 
 
-SKIP_CASES = {  # name: (n, congested blocks, kept-chunk fraction range: which branch runs)
+SKIP_CASES = {  # name: (n, congested blocks, range of the fraction of chunks that are not clean)
     # n = 5001 is not a multiple of the chunk
     "sorted": (8192, [], (0, 0)),
     "one_block": (8192, [(1000, 1400)], (0.01, 1 / 8)),
     "blocks_40pc": (5001, [(100, 1100), (2000, 3000)], (1 / 8, 1 / 2)),
-    # compressed blocks are runs of descending chunks: the full-capacity buffer, one kernel
-    # iteration per chunk inside them
+    # compressed blocks are runs of descending chunks: one kernel iteration per chunk
+    # inside them
     "blocks_80pc": (8192, [(0, 3000), (3100, 6700)], (1 / 2, 1)),
     "block_at_the_end": (5001, [(4700, 5001)], (0.01, 1 / 8)),  # the padded chunk kept
     "block_at_the_start": (4096, [(0, 50)], (0.001, 1 / 8)),
@@ -525,12 +525,11 @@ def test_skip_path_matches_scipy_on_step_like_data(case, dtype):
     assert lo <= _kept(y) <= hi
     rtol = 1e-12 if dtype == np.float64 else 1e-6
     sol, bid = check(y, w, rtol=rtol, exact_blocks=dtype == np.float64)
-    # below 1/2 kept the kernel runs on the kept chunks only: the others are exactly their
-    # own values (the kernel's singleton is w·y / w, which may round)
+    # the clean chunks are exactly their own values (the kernel's singleton is w·y / w,
+    # which may round)
     from jgranular._pav import _CHUNK
-    if hi <= 1 / 2:
-        clean = np.repeat(_clean_chunks(y), _CHUNK)[:n]
-        assert np.array_equal(np.asarray(sol)[clean], y[clean])
+    clean = np.repeat(_clean_chunks(y), _CHUNK)[:n]
+    assert np.array_equal(np.asarray(sol)[clean], y[clean])
 
 
 def _rows_desc(y):
@@ -568,13 +567,14 @@ def test_descending_chunks_as_units(n, dtype):
 
 def test_units_and_elements_give_the_same_pools():
     # _kernel_rows directly: the same rows with and without the unit flags
-    from jgranular._pav import _CHUNK, _kernel_rows
+    from jgranular._pav import _CHUNK, _kernel_rows, _spread
     rng = np.random.default_rng(7)
     y, w = _step_like(64 * _CHUNK, [(300, 1200), (1500, 1520)], rng)
     Y, W = jnp.asarray(y).reshape(64, _CHUNK), jnp.asarray(w).reshape(64, _CHUNK)
     desc = jnp.asarray(_rows_desc(y))
     assert 10 <= int(desc.sum()) < 64
-    run = jax.jit(lambda u: _kernel_rows(Y, W, u, jnp.int32(y.size), True, False))
+    run = jax.jit(lambda u: [_spread(u, a) for a in
+                             _kernel_rows(Y, W, u, jnp.int32(y.size), True, False)])
     (s1, b1, w1), (s0, b0, w0) = run(desc), run(jnp.zeros_like(desc))
     np.testing.assert_array_equal(b1, b0)
     np.testing.assert_allclose(s1, s0, rtol=1e-13, atol=1e-14)
@@ -669,8 +669,9 @@ def test_accurate_mode_serial_and_lockstep():
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU codegen property")
 @pytest.mark.slow
 def test_skip_path_kernels_stay_one_loop_nest_each():
-    # the compacted kernel has a dynamic length; its loops must still compile to single
-    # kernels (xla_cpu_small_call), in every branch, in float64 and float32
+    # the chunked kernel reads its units inside the loops and the chunks are classified by
+    # serial loops; every loop must still compile to a single kernel (xla_cpu_small_call),
+    # in float64 and float32
     from jgranular._pav import _SKIP_MIN
     n = _SKIP_MIN + 7
     for dt in (jnp.float64, jnp.float32):
@@ -679,8 +680,8 @@ def test_skip_path_kernels_stay_one_loop_nest_each():
                        jnp.ones(n, dt))
             if "xla_cpu_small_call" not in txt:
                 pytest.skip("this XLA:CPU does not hoist small while loops")
-            # three branches (two capacities, the plain kernel), a build and a fill each
-            assert len(re.findall(r"xla_cpu_small_call", txt)) >= 6, (dt, acc)
+            # the two classifying loops, the build and the fill
+            assert len(re.findall(r"xla_cpu_small_call", txt)) >= 4, (dt, acc)
             # every while op sits in a computation that a small call runs as one kernel
             comp = None
             for line in txt.splitlines():
@@ -688,3 +689,27 @@ def test_skip_path_kernels_stay_one_loop_nest_each():
                     comp = line.split(" ")[0]
                 if " while(" in line:
                     assert re.fullmatch(r"%while\.\d+_computation", comp), (dt, acc, comp)
+
+
+@pytest.mark.parametrize("n", [300, 3001, 8192, 20_011])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_starts_are_the_pool_starts(n, dtype):
+    # pav(..., starts=True) (the stepper's call): the flags of the pools of the ids call, on
+    # every path (plain below the chunked sizes; units; clean chunks; a padded last chunk)
+    # and under vmap (the batched kernel's ids turned into flags)
+    rng = np.random.default_rng(n + 1)
+    y, w = _step_like(n, [(n // 10, n // 10 + n // 8), (n // 2, n // 2 + 40), (n - 97, n)], rng,
+                      dtype)
+    yj, wj = jnp.asarray(y), jnp.asarray(w)
+    sol, bid, W = pav(yj, wj, with_weights=True)
+    s_sol, starts, s_W = pav(yj, wj, with_weights=True, starts=True)
+    _, bid_ref = ref_pav(y, w)
+    expect = np.r_[True, np.diff(bid_ref) != 0]
+    assert starts.dtype == bool
+    np.testing.assert_array_equal(starts, expect)
+    np.testing.assert_array_equal(s_sol, sol)
+    np.testing.assert_array_equal(s_W, W)
+    assert 1 < expect.sum() < n  # pools of several elements and singletons
+    vm = jax.vmap(lambda a: pav(a, wj, starts=True)[1])(jnp.stack([yj, yj[::-1]]))
+    np.testing.assert_array_equal(vm[0], expect)
+    np.testing.assert_array_equal(vm[1], np.r_[True, np.diff(ref_pav(y[::-1], w)[1]) != 0])
