@@ -128,8 +128,14 @@ class Lubrication(mem.MemoryModel):
         return (S0, G, U0, log_q0), (S0, U0 if keep_U else None, G if keep_G else None)
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
-        S, G, U_free, log_q0_inf = state
         keep_U, keep_G = mem.wants(outputs)
+        (S, G, U_free, log_q0_inf), _ = self.advance(sys, state, t0, h, force, quadrature)
+        return (S, G, U_free, log_q0_inf), (S, U_free if keep_U else None,
+                                           G if keep_G else None)
+
+    def advance(self, sys, state, t0, h, force, quadrature):
+        """One step: (the new state, the number of Newton iterations it took)."""
+        S, G, U_free, log_q0_inf = state
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
@@ -142,12 +148,12 @@ class Lubrication(mem.MemoryModel):
         hs = jnp.where(moving, h, 1.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
         G_lim = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
-        G_new = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim, lax.stop_gradient(G))
+        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim,
+                                       lax.stop_gradient(G))
         S_new = Z - hs * minv * diff_adj(G_new)
         S, G = jnp.where(moving, S_new, S), jnp.where(moving, G_new, G)
         U_free = U_free + dU
-        return (S, G, U_free, log_q0_inf), (S, U_free if keep_U else None,
-                                           G if keep_G else None)
+        return (S, G, U_free, log_q0_inf), jnp.where(moving, iterations, 0)
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, G = frames
@@ -309,12 +315,21 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
         return lq, q, b, scale, jnp.max(jnp.where(active, ratio, 0.0))
 
     def update(G, lq, q, b, scale):
-        # log form where the gap's exponential term matters at b (b/ε ≥ h A_jj); below it
-        # the row is linear in G and b is a cancellation: its log would amplify round-off
-        log_row = b > eps * dA
-        lb = jnp.log(jnp.where(log_row, b, 1.0))
-        w = jnp.where(log_row, b, q) / eps
-        r = jnp.where(log_row, b * (lb - lq), b - q)
+        # log form where the gap's exponential term matters at b (b/ε > h A_jj); below it
+        # the row is linear in G and b is a cancellation: its log would amplify round-off.
+        # Only where its capped step reaches the target (ln b − ln q ≤ GROWTH): on a closed
+        # gap (q ~ e^{-1e10}) a leftover b > εhA_jj would ask for e^{huge}, and the capped
+        # step would crawl GROWTH·ε an iteration, dragging its neighbours (the linear row
+        # takes b as the residual it is). A gap far above a target below εhA_jj (q > εhA_jj
+        # ≥ b) is sent down to max(b, εhA_jj/2) in log form: the exponential form would lower
+        # it by one e-fold an iteration; below εhA_jj the row is linear and Newton quadratic
+        # (the half keeps this jump's fixed point out of the rows it applies to).
+        lo = eps * dA
+        tgt = jnp.maximum(b, 0.5 * lo)
+        lt = jnp.log(jnp.where(tgt > 0, tgt, 1.0))
+        log_row = ((b > lo) & (lt - lq <= GROWTH)) | ((b <= lo) & (q > lo))
+        w = jnp.where(log_row, tgt, q) / eps
+        r = jnp.where(log_row, tgt * (lt - lq), b - q)
         r = jnp.where(active, r, -G)
         w = jnp.where(active, w, 0.0)
         return thomas(dl, dA + w, du, r)
@@ -357,18 +372,38 @@ def _tridiagonal_of(g, N, dtype):
 
 
 def solve_gaps(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
-    """G^{n+1} of one step, differentiable by the implicit function theorem (the starts
-    G_lim, G_prev carry no derivative)."""
+    """(G^{n+1} of one step, the Newton iterations it took); G is differentiable by the
+    implicit function theorem (the starts G_lim, G_prev carry no derivative)."""
     args = (log_q0, qZ, minv, active, eps, h)
 
     def f(G):
         return _residual(G, *args)
 
     def solve(_, G0):
-        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0, G_prev)[0]
+        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0, G_prev)
 
     def tangent_solve(g, y):
         dl, d, du = _tridiagonal_of(g, y.shape[0], y.dtype)
         return lax.linalg.tridiagonal_solve(dl, d, du, y[:, None])[:, 0]
 
-    return lax.custom_root(f, G_lim, solve, tangent_solve)
+    return lax.custom_root(f, G_lim, solve, tangent_solve, has_aux=True)
+
+
+def newton_iterations(scene, force, t_final, dt, epsilon, quadrature="exact"):
+    """The Newton iterations of every step of a run (a diagnostic for the benchmark and the
+    tests; the same step as ``jg.simulate(..., memory=Lubrication(epsilon))``)."""
+    model = Lubrication(epsilon)
+    sys_ = mem.system(scene)
+    S0 = scene.X0 - sys_.Xt
+    K = int(round(t_final / dt))
+
+    @jax.jit
+    def run(model, S0, U0):
+        state, _ = model.init(sys_, force, S0, U0, ("X",))
+
+        def one(state, t0):
+            return model.advance(sys_, state, t0, jnp.asarray(dt, S0.dtype), force, quadrature)
+
+        return lax.scan(one, state, jnp.arange(K, dtype=S0.dtype) * dt)[1]
+
+    return np.asarray(run(model, S0, scene.U0))

@@ -267,3 +267,26 @@ def test_scene_built_and_checked_inside_jit():
     assert 0.05 < float(x) < 0.25  # fell toward the floor, stopped short of it
     with pytest.raises(ValueError, match="positive initial gap to the left wall"):
         jax.jit(lambda e: run(e, x0=0.05))(0.01)
+
+
+def _heavy_column():
+    """100 particles of mass 100 (ρ* = 1e4) falling 100 g onto a floor: dt = 1e-3, so
+    εhA_jj = 2e-14 at ε = 1e-9, below the leftover residual of a closed gap's equation."""
+    col = jg.column(100, density=0.5, height=1.0, floor=0.0)
+    return col.replace(m=col.m * 1e4, rho_max=1e4), jg.gravity(100.0)
+
+
+def test_newton_does_not_crawl_on_closed_gaps():
+    """Regression: a gap closed on the floor (q ~ e^{-1e11}) whose equation's right-hand side
+    b is a leftover residual above εhA_jj was solved in log form, which asked for e^{1e11}:
+    the step, capped at GROWTH·ε, crawled and dragged its neighbour: steps of this run hit
+    MAX_NEWTON = 64. Now every step converges in a few iterations, to the adhesion run."""
+    from jgranular import _lubrication
+
+    scene, force = _heavy_column()
+    k = _lubrication.newton_iterations(scene, force, 0.1, 1e-3, 1e-9)
+    assert k.max() <= 4, np.bincount(k)
+    traj = jg.simulate(scene, force, 0.1, 1e-3, memory=jg.Lubrication(1e-9), save_at=[0.1])
+    ref = jg.simulate(scene, force, 0.1, 1e-3, save_at=[0.1])
+    assert np.all(np.isfinite(np.asarray(traj.X)))
+    assert np.max(np.abs(np.asarray(traj.X) - np.asarray(ref.X))) < 1e-9
