@@ -2,15 +2,20 @@
 ODE solver and against the adhesion limit, the two-block release, and the cost per step.
 
 1. One particle at a wall, m q̈ = m f − ε q̇/q, f = −α until t*, +α after (α = 0.2, t* = 1,
-   q0 = 0.05, at rest, dt = 1e-3, T = 3). The wall is a particle of mass 1e12 that feels no
-   force (public API only; its velocity stays below 1e-12). Errors (max over the grid of the
-   gap): to Maury's limit (contact at sqrt(2q0/α), stuck until 2t*, the adhesion solution)
-   and to scipy's Radau for y = ln q (rtol 1e-10) where Radau succeeds.
+   q0 = 0.05, at rest, dt = 1e-3, T = 3): ``jg.Scene([m], [w/2 + q0], [0], walls=(0, None))``,
+   the particle's left edge X − w/2 (w = m/ρ* = 1) at gap q0 from the floor. Errors (max
+   over the grid of the gap): to Maury's limit (contact at sqrt(2q0/α), stuck until 2t*, the
+   adhesion solution) and to scipy's Radau for y = ln q (rtol 1e-10) where Radau succeeds.
+   The floor is the error of ``memory="adhesion"`` (the ε = 0 step) to Maury's limit on the
+   same grid; the rate is fitted on the ε/m ≤ 1e-2 (above it the error saturates at q0) whose
+   error exceeds 10× that floor (where ε, not dt, sets the error).
 2. Two blocks at density 0.99 (N = 200, SwitchingForce(0.5, 1), dt = 1e-2, T = 4): release
    time (first save time after the closest approach where the central gap exceeds 1e-6) and
    the W1 distance max_t Σ m |X − X_ref| to the adhesion and the lagrangian runs.
 3. Cost: wall time per step at N = 2000 (same scene and force, 400 steps) against ε, and the
-   adhesion step, timed interleaved in one run (medians of ``repeats``).
+   adhesion step, timed interleaved in one run (medians and minima of ``repeats``), and the
+   mean Newton iterations per step (``jgranular._lubrication.newton_iterations``, the same
+   step).
 
     PYTHONPATH=$PWD python3 benchmarks/bench_memory_models.py [--quick]
 """
@@ -26,31 +31,26 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import describe, machine_info, write_results  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import jgranular as jg  # noqa: E402
+from jgranular._lubrication import newton_iterations  # noqa: E402  (a diagnostic)
 
-ALPHA, T_STAR, Q0, M_WALL = 0.2, 1.0, 0.05, 1e12
+ALPHA, T_STAR, Q0 = 0.2, 1.0, 0.05
+WALL_FORCE = jg.SwitchingForce(ALPHA, T_STAR, x_switch=-10.0)  # −α at x ≥ −10 until t*
 
 
 def wall_scene(m=1.0):
-    return jg.Scene([M_WALL, m], [0.0, 1.0 + Q0], [0.0, 0.0], rho_max=[M_WALL, m])
-
-
-WALL_FORCE = jg.FunctionForce(
-    lambda t, x, p: jnp.stack([0.0 * t, jnp.where(t <= p["t_star"], -p["alpha"], p["alpha"])]
-                              ).astype(x.dtype),
-    {"alpha": ALPHA, "t_star": T_STAR}, position_dependent=False)
+    """One particle of width w = m/ρ* = 1 (ρ* = m), its left edge at gap q0 from a floor."""
+    return jg.Scene([m], [0.5 + Q0], [0.0], rho_max=[m], walls=(0.0, None))
 
 
 def wall_gap(eps, dt=1e-3, T=3.0, m=1.0):
-    traj = jg.simulate(wall_scene(m), WALL_FORCE, T, dt, memory=jg.Lubrication(eps),
-                       outputs=("X",))
-    X = np.asarray(traj.X)
-    return np.asarray(traj.t), X[:, 1] - X[:, 0] - 1.0
+    memory = "adhesion" if eps == 0 else jg.Lubrication(eps)
+    traj = jg.simulate(wall_scene(m), WALL_FORCE, T, dt, memory=memory, outputs=("X",))
+    return np.asarray(traj.t), np.asarray(traj.X)[:, 0] - 0.5  # X − w/2 − wall
 
 
 def maury_gap(t):
@@ -120,12 +120,14 @@ def main():
         wall.append(row)
         ode_s = "  (fails)" if ode is None else f"{row['err_ode']:10.2e}"
         print(f"{eps:8.0e} {row['err_maury']:10.2e} {ode_s}")
-    # the rate above the floor that the step at this dt leaves as ε → 0 (10× the last error)
-    floor = wall[-1]["err_maury"]
+    # the floor: the ε = 0 step's own error at this dt; the rate on the points 10× above it
+    t, q = wall_gap(0)
+    floor = float(np.max(np.abs(q - maury_gap(t))))
+    print(f"{'adhesion':>8} {floor:10.2e}   (the floor: the eps = 0 step at this dt)")
     small = [r for r in wall if r["eps_over_m"] <= 1e-2 and r["err_maury"] > 10 * floor]
     wall_rate = rate([r["eps_over_m"] for r in small], [r["err_maury"] for r in small])
     print(f"rate of the error to Maury's limit for 1e-2 >= eps/m (error > 10 x the floor "
-          f"{floor:.2e}): {wall_rate:.2f}")
+          f"{floor:.2e}, {len(small)} points): {wall_rate:.2f}")
 
     # 2. two blocks at density 0.99
     n = 60 if args.quick else 200
@@ -174,13 +176,19 @@ def main():
             jax.block_until_ready(run(mm))
             times[name].append(time.perf_counter() - t0)
     base = statistics.median(times["adhesion"])
+    base_min = min(times["adhesion"])
     cost = []
-    print(f"\n3. cost per step, N = {N}, {steps} steps, median of {repeats} interleaved runs")
-    print(f"{'model':>20} {'us/step':>9} {'x adhesion':>11}")
-    for name, _ in models:
-        med = statistics.median(times[name])
-        cost.append({"model": name, "us_per_step": 1e6 * med / steps, "ratio": med / base})
-        print(f"{name:>20} {1e6 * med / steps:9.1f} {med / base:11.2f}")
+    print(f"\n3. cost per step, N = {N}, {steps} steps, {repeats} interleaved runs: median "
+          f"(min); Newton iterations per step")
+    print(f"{'model':>20} {'us/step':>9} {'x adhesion':>11} {'x (min)':>8} {'newton':>7}")
+    for (name, _), eps in zip(models, [None] + eps_cost, strict=True):
+        med, low = statistics.median(times[name]), min(times[name])
+        newton = None if eps is None else float(np.mean(
+            newton_iterations(scene, force, 4.0, 1e-2, eps)))
+        cost.append({"model": name, "us_per_step": 1e6 * med / steps, "ratio": med / base,
+                     "ratio_min": low / base_min, "newton_mean": newton})
+        print(f"{name:>20} {1e6 * med / steps:9.1f} {med / base:11.2f} {low / base_min:8.2f} "
+              + ("" if newton is None else f"{newton:7.2f}"))
 
     path = write_results("memory_models", args.quick, {
         "machine": info, "wall": {"rows": wall, "rate_above_floor": wall_rate, "floor": floor,

@@ -35,7 +35,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -59,21 +58,20 @@ print(f"scale = {SCALE}: N = {N}")
 # Maury's gluey particle: a particle of mass m at rest at gap q0 = 0.05 from a wall, pushed
 # towards it with acceleration α = 0.2 until t* = 1 and pulled away after. The limit ε → 0
 # (the adhesion model) hits the wall at sqrt(2q0/α), sticks until 2t* and then flies off.
-# The wall here is a particle of mass 1e12 that feels no force.
+# The wall is a real one, `jg.Scene(..., walls=(0.0, None))`: the particle occupies
+# [X − w/2, X + w/2] with w = m/ρ* = 1, so its gap to the floor is q = X − 1/2. The
+# lubrication force acts across that gap like across any other.
 
 # %%
 ALPHA, T_STAR, Q0 = 0.2, 1.0, 0.05
-wall_scene = jg.Scene([1e12, 1.0], [0.0, 1.0 + Q0], [0.0, 0.0], rho_max=[1e12, 1.0])
-wall_force = jg.FunctionForce(
-    lambda t, x, p: jnp.stack([0.0 * t, jnp.where(t <= p["t_star"], -p["alpha"], p["alpha"])]
-                              ).astype(x.dtype),
-    {"alpha": ALPHA, "t_star": T_STAR}, position_dependent=False)
+wall_scene = jg.Scene([1.0], [0.5 + Q0], [0.0], walls=(0.0, None))  # left edge at q0
+wall_force = jg.SwitchingForce(ALPHA, T_STAR, x_switch=-10.0)  # −α (towards the floor) until t*
 
 
 def gap(eps, dt=1e-3):
-    traj = jg.simulate(wall_scene, wall_force, 3.0, dt, memory=jg.Lubrication(eps))
-    X = np.asarray(traj.X)
-    return np.asarray(traj.t), X[:, 1] - X[:, 0] - 1.0
+    memory = "adhesion" if eps == 0 else jg.Lubrication(eps)
+    traj = jg.simulate(wall_scene, wall_force, 3.0, dt, memory=memory)
+    return np.asarray(traj.t), np.asarray(traj.X)[:, 0] - 0.5  # X − w/2 − wall
 
 
 def maury(t):
@@ -129,16 +127,23 @@ for eps, em, eo in rows:
     print(f"ε/m = {eps:7.0e}: to Maury {em:.2e}, to Radau " +
           ("(Radau fails)" if eo is None else f"{eo:.2e}"))
 err = np.array([r[1] for r in rows])
-sel = (e <= 1e-2) & (err > 10 * err[-1])  # above the floor the step leaves at this dt
+t0, q_adh = gap(0)  # the ε = 0 step (memory="adhesion"): its own error is the floor at this dt
+floor = np.max(np.abs(q_adh - maury(t0)))
+ax[1].axhline(floor, color="k", ls=":", label="floor: the adhesion step at this dt")
+ax[1].legend()
+sel = (e <= 1e-2) & (err > 10 * floor)  # ε, not dt, sets the error (above 1e-2 it saturates)
 if sel.sum() >= 2:
     slope = np.polyfit(np.log(e[sel]), np.log(err[sel]), 1)[0]
-    print(f"measured rate for ε/m ≤ 1e-2 above the floor {err[-1]:.1e}: {slope:.2f}")
+    print(f"floor (adhesion at dt = 1e-3) {floor:.1e}; rate for ε/m ≤ 1e-2 with error > 10× "
+          f"the floor ({sel.sum()} points): {slope:.2f}")
 
 # %% [markdown]
 # Radau follows the ε-system down to ε/m ≈ 1e-2 and fails below (the gap falls under what it
 # can step through). jgranular agrees with it to a few 1e-5 where both run, and its gap
-# approaches Maury's limit linearly in ε/m until it meets the floor of the step at this dt
-# (the limit scheme's own error: a pressed contact keeps a velocity ~hf/2).
+# approaches Maury's limit about linearly in ε/m (the printed rate), all the way to
+# ε/m = 1e-8: the floor, the ε = 0 step's own error at this dt, is at round-off, because the
+# adhesion step at a wall is exact for this force (`quadrature="exact"`, a grid containing t*
+# and 2t*). The error is the ε-system's distance to its limit, not the scheme's.
 
 # %% [markdown]
 # ## 2. The two blocks at density 0.99: which memory does the limit select?
