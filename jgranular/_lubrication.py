@@ -21,15 +21,17 @@ condition of the strictly convex Φ(G) = Σ ε q(0) e^{G/ε} − G·q(Z) + (h/2)
 Hessian diag(q/ε) + hA is tridiagonal: O(n) per Newton iteration. As ε → 0 it becomes
 G ≤ 0, q ≥ 0, qG = 0 for S^{n+1} = P(Z): the adhesion step (asymptotic preserving).
 
-Newton starts from that limit, or from the previous G where that is nearer the root
-(``_newton``). The limit costs one projection, skipped when Z is strictly in order (G from
-its multipliers on closed gaps and ε ln(q_P/q(0)) on open ones). Newton solves, row by row,
-the exponential form of the equation
-(rows whose right-hand side b = q(Z) − hAG is ≤ 0: closing gaps, where it is linear in G) or
-its logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > 0, where the exponential form would
-overshoot by a factor b/q); both share the root, and the iteration matrix is still
-diag(w) + hA, symmetric and tridiagonal. It stops when the update is below √eps/100 relative
-(the next one would be at round-off) or after ``MAX_NEWTON`` iterations.
+Newton starts from that limit, or from the prediction 2G^n − G^{n−1} (G^{n−1} is carried)
+where that is nearer the root (``_newton``). The limit costs one projection, skipped when Z
+is strictly in order (G from its multipliers on closed gaps and ε ln(q_P/q(0)) on open
+ones). Newton solves, row by row, the exponential form of the equation (rows whose
+right-hand side b = q(Z) − hAG is ≤ εhA_jj: closing gaps, where it is linear in G) or its
+logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > εhA_jj, where the exponential form would
+overshoot by a factor b/q; only where ln(b/q) ≤ GROWTH, which its capped step reaches; a gap
+far above a target below εhA_jj is sent down to it in log form, where the exponential form
+would lower it one e-fold an iteration); all share the root, and the iteration matrix is
+still diag(w) + hA, symmetric and tridiagonal. It stops when the update is below √eps/100
+relative (the next one would be at round-off) or after ``MAX_NEWTON`` iterations.
 
 Derivatives (both modes, w.r.t. ε, the data and the force) come from the implicit function
 theorem through ``lax.custom_root``: the tangent solves the tridiagonal linearisation
@@ -125,17 +127,17 @@ class Lubrication(mem.MemoryModel):
         # +inf marks a side without a wall
         log_q0 = jnp.where(active, jnp.log(jnp.where(active, q0, 1.0)), jnp.inf)
         keep_U, keep_G = mem.wants(outputs)
-        return (S0, G, U0, log_q0), (S0, U0 if keep_U else None, G if keep_G else None)
+        return (S0, G, U0, log_q0, G), (S0, U0 if keep_U else None, G if keep_G else None)
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
         keep_U, keep_G = mem.wants(outputs)
-        (S, G, U_free, log_q0_inf), _ = self.advance(sys, state, t0, h, force, quadrature)
-        return (S, G, U_free, log_q0_inf), (S, U_free if keep_U else None,
-                                           G if keep_G else None)
+        state, _ = self.advance(sys, state, t0, h, force, quadrature)
+        S, G, U_free = state[:3]
+        return state, (S, U_free if keep_U else None, G if keep_G else None)
 
     def advance(self, sys, state, t0, h, force, quadrature):
         """One step: (the new state, the number of Newton iterations it took)."""
-        S, G, U_free, log_q0_inf = state
+        S, G, U_free, log_q0_inf, G_old = state
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
@@ -148,12 +150,15 @@ class Lubrication(mem.MemoryModel):
         hs = jnp.where(moving, h, 1.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
         G_lim = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
-        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim,
-                                       lax.stop_gradient(G))
+        # the predictor: G extrapolated linearly from the last two steps (G is smooth in time
+        # away from contacts: one Newton iteration fewer than from G^n at ε = 1e-3)
+        G_pred = lax.stop_gradient(2 * G - G_old)
+        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim, G_pred)
         S_new = Z - hs * minv * diff_adj(G_new)
-        S, G = jnp.where(moving, S_new, S), jnp.where(moving, G_new, G)
+        S, G, G_old = (jnp.where(moving, S_new, S), jnp.where(moving, G_new, G),
+                       jnp.where(moving, G, G_old))
         U_free = U_free + dU
-        return (S, G, U_free, log_q0_inf), jnp.where(moving, iterations, 0)
+        return (S, G, U_free, log_q0_inf, G_old), jnp.where(moving, iterations, 0)
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, G = frames
@@ -290,14 +295,16 @@ def thomas(dl, d, du, b):
 
 def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
     """Newton on the step's equation, row by row in exponential or logarithmic form, from
-    the ε → 0 limit G_lim or the previous step's G_prev; (G, the number of iterations).
+    the ε → 0 limit G_lim or the prediction G_prev (2G^n − G^{n−1}); (G, the number of
+    iterations, as a float: custom_root gives its aux a tangent).
 
     The start is G_prev where it is nearer the root (smaller residual, relative to its
     terms) and no gap's G differs from the limit's by more than GROWTH·ε; the limit
     otherwise. The limit is right where contacts are made, held or released at small ε
     (from G_prev a gap released from deep contact would open only by e^GROWTH an
-    iteration); G_prev where ε is large (G is smooth in time: one iteration fewer at
-    ε = 1)."""
+    iteration); G_prev where ε is large (G is smooth in time: from 2G^n − G^{n−1}, 1.2
+    iterations a step at ε = 1 on the two blocks at density 0.99, N = 2000, where G^n took
+    2.0)."""
     dl, dA, du = _hA_bands(minv, active, h)
     tol = 0.01 * float(np.sqrt(np.finfo(qZ.dtype).eps))
 
@@ -358,7 +365,7 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
     start = jax.tree_util.tree_map(lambda u, v: jnp.where(warm, u, v), (G_prev, *prev),
                                    (G_lim, *lim))
     carry = lax.while_loop(cond, body, (*start, jnp.asarray(jnp.inf, qZ.dtype), 0))
-    return carry[0], carry[-1]
+    return carry[0], carry[-1].astype(qZ.dtype)  # a float: custom_root's aux gets a tangent
 
 
 def _tridiagonal_of(g, N, dtype):
@@ -406,4 +413,4 @@ def newton_iterations(scene, force, t_final, dt, epsilon, quadrature="exact"):
 
         return lax.scan(one, state, jnp.arange(K, dtype=S0.dtype) * dt)[1]
 
-    return np.asarray(run(model, S0, scene.U0))
+    return np.asarray(run(model, S0, scene.U0)).astype(int)
