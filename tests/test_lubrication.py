@@ -290,3 +290,15 @@ def test_newton_does_not_crawl_on_closed_gaps():
     ref = jg.simulate(scene, force, 0.1, 1e-3, save_at=[0.1])
     assert np.all(np.isfinite(np.asarray(traj.X)))
     assert np.max(np.abs(np.asarray(traj.X) - np.asarray(ref.X))) < 1e-9
+
+
+@pytest.mark.parametrize("eps", [1e-9, 1e-12])
+def test_newton_converges_at_tiny_eps(eps):
+    """Regression: on the two blocks at density 0.99 (N = 20, dt = 1e-2) at ε = 1e-12, Newton
+    ran 31 iterations a step on average and 136 of the 400 steps stopped at MAX_NEWTON without
+    meeting its criterion (closed gaps whose leftover residual was taken in log form). Now
+    every step converges, in about one iteration on average."""
+    from jgranular import _lubrication
+
+    k = _lubrication.newton_iterations(_blocks(), jg.SwitchingForce(0.5, 1.0), 4.0, 1e-2, eps)
+    assert k.max() < 16 and k.mean() < 2, np.bincount(k)
