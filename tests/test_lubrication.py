@@ -267,3 +267,35 @@ def test_scene_built_and_checked_inside_jit():
     assert 0.05 < float(x) < 0.25  # fell toward the floor, stopped short of it
     with pytest.raises(ValueError, match="positive initial gap to the left wall"):
         jax.jit(lambda e: run(e, x0=0.05))(0.01)
+
+
+def _heavy_column():
+    """100 particles of mass 100 (ρ* = 1e4) falling 100 g onto a floor: dt = 1e-3, so
+    εhA_jj = 2e-14 at ε = 1e-9, below the leftover residual of a closed gap's equation."""
+    col = jg.column(100, density=0.5, height=1.0, floor=0.0)
+    return col.replace(m=col.m * 1e4, rho_max=1e4), jg.gravity(100.0)
+
+
+def test_newton_does_not_crawl_on_closed_gaps():
+    """Regression: a gap closed on the floor (q ~ e^{-1e11}) whose equation's right-hand side
+    b is a leftover residual above εhA_jj was solved in log form, which asked for e^{1e11}:
+    the step, capped at GROWTH·ε, crawled and dragged its neighbour: 78 of the 100 steps of
+    this run stopped at MAX_NEWTON = 64 (main's code, measured). Now every step converges in
+    at most one iteration (agreement with the adhesion model at tiny ε is tested on the two
+    blocks, test_two_blocks_tiny_eps_is_adhesion)."""
+    from jgranular import _lubrication
+
+    scene, force = _heavy_column()
+    k = _lubrication.newton_iterations(scene, force, 0.1, 1e-3, 1e-9)
+    assert k.max() <= 4, np.bincount(k)
+
+
+def test_newton_converges_at_tiny_eps(eps=1e-12):
+    """Regression: on the two blocks at density 0.99 (N = 20, dt = 1e-2) at ε = 1e-12, Newton
+    ran 31 iterations a step on average and 136 of the 400 steps stopped at MAX_NEWTON without
+    meeting its criterion (closed gaps whose leftover residual was taken in log form). Now
+    every step converges, in about one iteration on average."""
+    from jgranular import _lubrication
+
+    k = _lubrication.newton_iterations(_blocks(), jg.SwitchingForce(0.5, 1.0), 4.0, 1e-2, eps)
+    assert k.max() < 16 and k.mean() < 2, np.bincount(k)
