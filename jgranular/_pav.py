@@ -156,7 +156,7 @@ class _Units:
         return jnp.where(unit, i & ~(_CHUNK - 1), i)
 
 
-def _serial_build(y, w, start, row_len=None, length=None, units=None):
+def _serial_build(y, w, start, row_len=None, length=None, units=None, resid=False):
     """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
 
     ``start`` is None or a bool array of the same length (True: the element
@@ -167,23 +167,40 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None):
     takes one iteration per unit (the unit's other slots are never read).  Returns the
     two buffers in the layout described in the module docstring, with every final block
     but the last recorded, and the first index, mean and weight of the last block.
+
+    ``resid`` (static; the accurate mode): a block's running sum is Σ w·(y − a) about its
+    anchor a, the value of its first element (or unit), instead of Σ w·y: its rounding is
+    then k·eps of the spread inside the block, not of the data's magnitude, so the build's
+    pooling decisions are those of the exact means but for true near-ties.  The records
+    hold the residual sums (``_serial_fill`` adds the anchors back).
     """
     n = y.shape[0]
     dt = y.dtype
     n_i = _I32(n) if length is None else length
     barriers = start is not None or row_len is not None
 
+    def value(i):  # the anchor of a block starting at slot i
+        return _rd(y, i) if units is None else units.read(y, w, i)[0]
+
     def merge_loop(floor, carry):
         # Merge the current block (f, S, W) with the top of the stack
         # (ft, St, Wt) while mean(top) >= mean(cur); cross-multiplied, W > 0.
         # The merge decision is recomputed from the carry (no extra state).
         def cond(c):
-            f, S, W, St, Wt, _, _, _ = c
+            f, S, W, St, Wt, _, _, _, *anchors = c
+            if resid:  # at + St/Wt >= a + S/W
+                a, at = anchors
+                return (f > floor) & (St * W - S * Wt >= W * Wt * (a - at))
             return (f > floor) & (St * W >= S * Wt)
 
         def body(c):
-            f, S, W, St, Wt, ft, sol, bid = c
-            S = S + St
+            f, S, W, St, Wt, ft, sol, bid, *anchors = c
+            if resid:  # the merged block's sum about the top's anchor
+                a, at = anchors
+                S = S + St + W * (a - at)
+                a = at
+            else:
+                S = S + St
             W = W + Wt
             f = ft
             # New top: the block ending just before the merged block.  Only
@@ -194,12 +211,14 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None):
             St = _rd(sol, e)
             ft = _rd(bid, e)
             Wt = jnp.where(ft < e, _rd(sol, ft), _rd(w, e))
-            return f, S, W, St, Wt, ft, sol, bid
+            if resid:
+                anchors = [a, value(ft)]
+            return f, S, W, St, Wt, ft, sol, bid, *anchors
 
         return lax.while_loop(cond, body, carry)
 
     def outer_body(c):
-        i, f, floor, S, W, St, Wt, ft, sol, bid = c
+        i, f, floor, S, W, St, Wt, ft, sol, bid, *anchors = c
         # Record the current block [f, i-1] unconditionally.  If the block
         # then absorbs element i these writes are dead (the block's real
         # record is rewritten when it is eventually pushed, and nothing reads
@@ -213,7 +232,11 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None):
             yi, wi, step = _rd(y, i), _rd(w, i), 1
         else:
             yi, wi, step = units.read(y, w, i)
-        absorb = yi * W <= S  # mean(cur) >= y_i: pool (ties pool too)
+        if resid:
+            a, at = anchors
+            absorb = W * (yi - a) <= S  # a + S/W >= y_i
+        else:
+            absorb = yi * W <= S  # mean(cur) >= y_i: pool (ties pool too)
         if barriers:
             if start is None:
                 si = i % row_len == 0  # row_len is static: a multiply and shift
@@ -224,26 +247,33 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None):
             absorb = absorb & ~si
             # merges may not reach below a barrier
             floor = jnp.where(si, i, floor)
-        wyi = wi * yi
         # push: the current block becomes the top, element i the current block
         St = jnp.where(absorb, St, S)
         Wt = jnp.where(absorb, Wt, W)
         ft = jnp.where(absorb, ft, f)
-        S = jnp.where(absorb, S + wyi, wyi)
+        if resid:
+            S = jnp.where(absorb, S + wi * (yi - a), jnp.zeros_like(S))
+            anchors = [jnp.where(absorb, a, yi), jnp.where(absorb, at, a)]
+        else:
+            wyi = wi * yi
+            S = jnp.where(absorb, S + wyi, wyi)
         W = jnp.where(absorb, W + wi, wi)
         f = jnp.where(absorb, f, i)
         # After a push, mean(top) < y_i, so merges only follow absorbs.
-        f, S, W, St, Wt, ft, sol, bid = merge_loop(floor, (f, S, W, St, Wt, ft, sol, bid))
-        return i + step, f, floor, S, W, St, Wt, ft, sol, bid
+        f, S, W, St, Wt, ft, sol, bid, *anchors = merge_loop(
+            floor, (f, S, W, St, Wt, ft, sol, bid, *anchors))
+        return i + step, f, floor, S, W, St, Wt, ft, sol, bid, *anchors
 
     zero = jnp.zeros((), dt)
     i0 = _I32(0)
     y0, w0, i1 = (y[0], w[0], _I32(1)) if units is None else units.read(y, w, i0)
-    carry = (i1, i0, i0, w0 * y0, w0, zero, zero, i0, jnp.zeros(n, dt), jnp.zeros(n, _I32))
+    S0, anchors = (zero, [y0, zero]) if resid else (w0 * y0, [])
+    carry = (i1, i0, i0, S0, w0, zero, zero, i0, jnp.zeros(n, dt), jnp.zeros(n, _I32),
+             *anchors)
     carry = lax.while_loop(lambda c: c[0] < n_i, outer_body, carry)
-    _, f, _, S, W, _, _, _, sol, bid = carry
+    _, f, _, S, W, _, _, _, sol, bid, *anchors = carry
     # The last block [f, n-1] is not recorded: it is handed to the fill as is.
-    return sol, bid, f, S / W, W
+    return sol, bid, f, (anchors[0] + S / W) if resid else S / W, W
 
 
 def _kahan(s, c, x):
@@ -254,7 +284,7 @@ def _kahan(s, c, x):
 
 
 def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=None,
-                 starts=False, check=False):
+                 starts=False, check=False, resid=False):
     """Walk the recorded blocks right to left; write means and block ids (and pool weights).
 
     With ``starts`` (static) the second buffer gets pool-start flags (1 at the first slot of
@@ -279,7 +309,8 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
     as small as the spread inside the pool and their compensated sum is off by
     a few eps of it.  ``length``: only the first ``length`` elements are filled.
     ``units`` (the build's): only a unit's first slot is read and written (the caller
-    broadcasts a unit's values over its slots).
+    broadcasts a unit's values over its slots).  ``resid``: the records hold residual sums
+    about each block's first value (``_serial_build``; ``y`` given).
     """
     n = sol.shape[0]
     accurate = y is not None
@@ -329,7 +360,10 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
         S = _rd(sol, e)
         f = _rd(bid, e)
         W = jnp.where(f < e, _rd(sol, f), _rd(w, e))
-        return e, f, S / W, W, j - 1, sol, bid, wsum, *order
+        m = S / W
+        if resid:  # the residual sum about the block's anchor
+            m = m + (_rd(y, f) if units is None else units.read(y, w, f)[0])
+        return e, f, m, W, j - 1, sol, bid, wsum, *order
 
     # every element is written; ones, not zeros: a second zeros broadcast would be merged with
     # the one that initialised sol, and XLA would then copy it to get two buffers
@@ -342,14 +376,23 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
     return (sol, bid, *([wsum] if with_weights else []), *order[1:])
 
 
+def _resid(accurate, y):
+    """Whether the build keeps residual sums (``_serial_build``): in the accurate mode below
+    float64.  In float64 the plain sums decide the pools well enough, and the residual
+    build's body would exceed XLA:CPU's small-loop budget (it would run op by op)."""
+    return bool(accurate) and jnp.finfo(y.dtype).bits < 64
+
+
 def _serial_flat(y, w, start, row_len=None, with_weights=False, accurate=False):
     """Serial PAV of a 1-D sequence (segments split at ``start`` and at
     multiples of ``row_len``).
 
     Returns (solution, descending block ids[, pool weights]); see ``_serial_fill``.
     """
-    sol, bid, f, m, W = _serial_build(y, w, start, row_len)
-    return _serial_fill(sol, bid, w, f, m, W, with_weights, y if accurate else None)
+    resid = _resid(accurate, y)
+    sol, bid, f, m, W = _serial_build(y, w, start, row_len, resid=resid)
+    return _serial_fill(sol, bid, w, f, m, W, with_weights, y if accurate else None,
+                        resid=resid)
 
 
 # Chunks of _CHUNK elements (``_serial_chunked``): from _UNITS_MIN elements the descending
@@ -459,10 +502,12 @@ def _kernel_rows(Yk, Wk, unit, length, with_weights, accurate, code=None, means=
     units = _Units(code, *means)
     y, w = Yk.reshape(-1), Wk.reshape(-1)
     # length 1 when nothing is kept: the build then does nothing, the fill writes nothing
-    sol, bid, f, m, W = _serial_build(y, w, None, length=jnp.maximum(length, 1), units=units)
+    resid = _resid(accurate, y)
+    sol, bid, f, m, W = _serial_build(y, w, None, length=jnp.maximum(length, 1), units=units,
+                                      resid=resid)
     sol, bid, *rest = _serial_fill(sol, bid, w, f, m, W, with_weights,
                                    y if accurate else None, length=length, units=units,
-                                   starts=starts, check=check)
+                                   starts=starts, check=check, resid=resid)
     return (sol.reshape(cap, c), (bid if starts else bid - bid[0]).reshape(cap, c),
             *(v.reshape(cap, c) for v in rest[:int(with_weights)]), *rest[int(with_weights):])
 

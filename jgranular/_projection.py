@@ -63,7 +63,9 @@ def _pav_accurate(y, w, start, with_weights=False, starts=False):
     and the weighted residuals y − S (as small as the spread of the data in the pool, not as
     large as the data) with Kahan compensation (error a few eps), and corrects the mean by
     their ratio; elements that the kernel skips as pools of their own are exact already.
-    Where the corrected means of two neighbouring pools come out of order (the kernel's
+    Its build keeps each pool's sum about the pool's first value (``_pav._serial_build``,
+    ``resid``), so it pools as the exact means would but for true near-ties. Where the
+    corrected means of two neighbouring pools still come out of order (the kernel's
     rounding split a near-tie), the kernel runs again on the corrected means (constant on
     the pools, so each pool is a run of units) and merges them, then once more with plain
     running sums if a second near-tie is still out of order, so the result stays exactly

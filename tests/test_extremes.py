@@ -165,11 +165,24 @@ def test_float32_near_tie_found_by_the_kernel_on_the_stepper_path():
     from jgranular._projection import isotonic_with_starts
 
     n = N_BIG - 1
-    y = np.linspace(0.1124, 0.1024, n).astype(np.float32)
-    w = np.full(n, 1.0 / n, np.float32)
+    # one pool; the noise keeps every chunk out of the units (element by element in the
+    # kernel). The accurate build's residual sums are off by a few ulps; this seed's are
+    # low (-6 ulps), so the kernel keeps the element apart and the repair must merge it
+    rng = np.random.default_rng(2)
+    y = (np.linspace(0.1124, 0.1024, n) + 2e-6 * rng.standard_normal(n)).astype(np.float32)
+    w = (rng.uniform(0.5, 1.5, n) / n).astype(np.float32)
     true = np.average(y.astype(np.float64), weights=w.astype(np.float64))
-    kernel = float(jax.jit(_pav.pav)(jnp.asarray(y), jnp.asarray(w))[0][0])
-    assert kernel != true  # the running sum over the units is off
+    # the mean the accurate build holds for the pool (the chunked kernel's build runs the
+    # same operations on these data)
+    kernel = float(jax.jit(lambda a, b: _pav._serial_build(a, b, None, resid=True)[3])(
+        jnp.asarray(y), jnp.asarray(w)))
+    assert kernel < true  # the running sum is off, low
+    # by a few ulps (residual sums about the pool's first value); the plain running sum
+    # Σ w·y is off by thousands
+    plain = float(jax.jit(lambda a, b: _pav._serial_build(a, b, None)[3])(
+        jnp.asarray(y), jnp.asarray(w)))
+    ulp = float(np.spacing(np.float32(true)))
+    assert abs(kernel - true) <= 32 * ulp < abs(plain - true)
     lo, hi = sorted((kernel, true))
     y2 = np.append(y, np.float32(0.5 * (lo + hi))).astype(np.float32)
     w2 = np.append(w, w[0]).astype(np.float32)
