@@ -15,10 +15,10 @@ What is measured, all in the same run (ratios are between numbers of this run on
 3. The paper's method: one CVXOPT QP per step, ``cvxopt.solvers.qp`` with P = diag(m) (the
    mass-weighted objective ½ Σ m (X − Z)²) and the (N−1)×N sparse difference matrix G
    (docs/model.md §6, erratum 4: the paper's N×N G adds a false constraint). Only a few
-   steps are solved (spread over the run, each fed the exact pre-projection state of the numpy loop);
-   the total for all steps is EXTRAPOLATED from their median, and the output says so. The
-   QP's position error against the exact (PAV) projection of the same Z, at CVXOPT's
-   default tolerances, is reported.
+   steps are solved (spread over the run, each fed the exact pre-projection state of the
+   numpy loop); the total for all steps is EXTRAPOLATED from their median, and the output
+   says so. The QP's position error against the exact (PAV) projection of the same Z, at
+   CVXOPT's default tolerances, is reported.
 4. Gradient of a trajectory loss L = Σ_{t ∈ {1.5, 2.5, 3}} Σ_i X_i(t)² w.r.t. the
    SwitchingForce leaves (α, t*, x_switch): ``jit(grad(L))`` vs ``jit(L)``, as a ratio, with
    the gradient checked against the closed form of docs/model.md §4 (quadrature "exact").

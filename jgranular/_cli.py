@@ -47,7 +47,8 @@ def _scene(text):
 def _walls(text):
     parts = [v.strip() for v in text.split(",")]
     if len(parts) != 2:
-        raise argparse.ArgumentTypeError(f"expected LEFT,RIGHT (either may be 'none'), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected LEFT,RIGHT (either may be 'none'), got {text!r}")
     try:
         return tuple(None if v.lower() == "none" else float(v) for v in parts)
     except ValueError:

@@ -187,7 +187,7 @@ def cli_fit(args):
 
     estimates = {name: {"value": _finite_or_none(values[name]),
                         "stderr": _finite_or_none(errors[name])} for name in _FIT_PARAMS}
-    for name, e in estimates.items():
+    for name in estimates:
         print(f"{name:8s} = {float(values[name]):.6g} +/- {float(errors[name]):.2g}")
     what = "W2^2 / sigma^2 per particle" if kind == "density" else "mean squared residual"
     status = "converged" if res.converged else "NOT converged"

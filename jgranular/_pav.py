@@ -310,7 +310,8 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
     a few eps of it.  ``length``: only the first ``length`` elements are filled.
     ``units`` (the build's): only a unit's first slot is read and written (the caller
     broadcasts a unit's values over its slots).  ``resid``: the records hold residual sums
-    about each block's first value (``_serial_build``; ``y`` given).
+    about each block's first value (``_serial_build``; ``y`` given); a block of one element
+    or unit then has its exact mean, and only longer blocks are re-summed.
     """
     n = sol.shape[0]
     accurate = y is not None
@@ -332,10 +333,19 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
                 return prev(i, f), sw, cw, sr, cr
 
             z = jnp.zeros((), sol.dtype)
-            _, sw, _, sr, _ = lax.while_loop(lambda c: c[0] >= f, acc_body,
-                                             (first(e), z, z, z, z))
-            m = m + sr / sw
-            W = sw
+            i0 = first(e)
+            if resid:
+                # a block of one element or unit is exact already (its anchor, or the
+                # unit's vectorised mean): no re-sum
+                one = i0 == f
+                i0 = jnp.where(one, f - 1, i0)
+            _, sw, _, sr, _ = lax.while_loop(lambda c: c[0] >= f, acc_body, (i0, z, z, z, z))
+            if resid:
+                m = jnp.where(one, m, m + sr / jnp.where(one, 1, sw))
+                W = jnp.where(one, W, sw)
+            else:
+                m = m + sr / sw
+                W = sw
             if check:  # the value to the right of this block, and whether one was out of order
                 right, bad = order
                 lo_v = hi_v = m

@@ -239,7 +239,8 @@ def _layout(K, T, every_step, checkpoint, key):
     frames = _bucket(T)
     reuse = 1 if every_step else REUSE
     seen = _CAPACITY.setdefault(key, [])
-    fits = [(s, f) for s, f in seen if steps <= s <= reuse * steps and frames <= f <= REUSE * frames]
+    fits = [(s, f) for s, f in seen
+            if steps <= s <= reuse * steps and frames <= f <= REUSE * frames]
     if fits:
         steps, frames = min(fits)
     else:

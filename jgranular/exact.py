@@ -237,8 +237,8 @@ def heterogeneous(scene, t, *, alpha=0.5):
 
     Force +α for x < ½, −α for x > ½ (use ``SwitchingForce(alpha, inf, x_switch=0.5)``).
     Since ρ_0/ρ*_0 = 0.8, the labels y (initial positions) with ``|y − ½| ≤ a``,
-    a = min(2.5αt², ½), form the congested zone [½ − 0.8a, ½ + 0.8a], where ρ = ρ*, U = 0 and X = ½ + 0.8(y − ½);
-    the others translate freely, X = y ± αt²/2. Inside the zone
+    a = min(2.5αt², ½), form the congested zone [½ − 0.8a, ½ + 0.8a], where ρ = ρ*, U = 0
+    and X = ½ + 0.8(y − ½); the others translate freely, X = y ± αt²/2. Inside the zone
     Γ = −αt·min(F(y) − F(½ − a), F(½ + a) − F(y)), F the cumulative mass. With α = ½ the zone
     is [½ − t², ½ + t²], fully congested at t = sqrt(0.4) on [0.1, 0.9].
 

@@ -26,7 +26,7 @@ def test_reproduce_at_small_size(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == [
-        "errors.json", "heterogeneous.png", "two_blocks_adhesion.png",
+        "errors.json", "four_models.png", "heterogeneous.png", "two_blocks_adhesion.png",
         "two_blocks_lagrangian.png"]
     report = json.loads((out / "errors.json").read_text())
     assert report["n"] == 20 and report["dt"] == 0.05

@@ -5,8 +5,8 @@ On the paper's two blocks the contact t1 = sqrt(g/α) = 0.64 is a grid time for 
 gaps there (between the blocks, and between the touching particles inside each block) are
 zero up to round-off, and their signs decide which particles the projection pools: U and Γ
 come out as the right limit (all merged: U = 0), the left limit (apart: U = σαt1 = ±0.32,
-Γ = 0), or neither (a pool of part of each block moves with its mean velocity). Any saved time after t1 gets
-the right limit.
+Γ = 0), or neither (a pool of part of each block moves with its mean velocity). Any saved
+time after t1 gets the right limit.
 """
 
 import functools

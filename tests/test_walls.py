@@ -113,7 +113,8 @@ def _bounded_reference(z, m, lo, hi):
 
     n = len(z)
     cons = [{"type": "ineq", "fun": lambda s, i=i: s[i + 1] - s[i]} for i in range(n - 1)]
-    cons += [{"type": "ineq", "fun": lambda s: s[0] - lo}, {"type": "ineq", "fun": lambda s: hi - s[-1]}]
+    cons += [{"type": "ineq", "fun": lambda s: s[0] - lo},
+             {"type": "ineq", "fun": lambda s: hi - s[-1]}]
     res = minimize(lambda s: 0.5 * np.sum(m * (s - z) ** 2), np.clip(np.sort(z), lo, hi),
                    jac=lambda s: m * (s - z), constraints=cons, method="SLSQP",
                    options={"ftol": 1e-14, "maxiter": 500})
