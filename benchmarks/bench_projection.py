@@ -41,7 +41,7 @@ from scipy.optimize import isotonic_regression as scipy_iso  # noqa: E402
 
 import jgranular as jg  # noqa: E402
 from jgranular import _pav  # noqa: E402
-from jgranular._projection import compressed_map, isotonic_with_pools  # noqa: E402
+from jgranular._projection import compressed_map, isotonic_with_pools, isotonic_with_starts  # noqa: E402
 
 REPS_IN = 20  # calls per program in the in-program timings
 
@@ -262,11 +262,23 @@ def step_data_rows(quick):
     """The projection on the data the stepper really projects, against scipy (same data)."""
     fwd = jax.jit(lambda y, w: isotonic_with_pools(y, w))
     plain = jax.jit(lambda y, w: _pav._serial_single(y, w, None, False, skip=False))
+
+    # inside a program, as the stepper calls it (pool-start flags, REPS_IN calls in a
+    # fori_loop, each depending on the last result): no per-call dispatch and no fresh
+    # output buffers, whose page faults a standalone call at N = 1e5 pays. The dependency
+    # adds 0·S[0], which leaves the data exactly as they are (a shift would round the exact
+    # ties of a congested block apart)
+    @jax.jit
+    def in_program(y, w):
+        def one(i, r):
+            return isotonic_with_starts(y + 0.0 * r[0][0], w)
+        return lax.fori_loop(0, REPS_IN, one, isotonic_with_starts(y, w))
+
     rows = []
     print("\nthe stepper's own data (Z − X̃ before a step's projection), float64 unless "
           "said; ratio = median over rounds of time / scipy's time in the round")
     print(f"{'case':44s} {'pools':>7s} {'kept':>6s} {'iter/n':>6s} {'scipy µs':>9s} "
-          f"{'jg':>6s} {'plain':>6s} {'jg f32':>7s}")
+          f"{'jg':>6s} {'in prog':>7s} {'plain':>6s} {'jg f32':>7s}")
     for name, scene, force, dt, k in step_data_cases(quick):
         Z, m = next_step_data(scene, force, dt, k)
         ref = scipy_iso(Z, weights=m)
@@ -280,17 +292,21 @@ def step_data_rows(quick):
         err32 = float(np.max(np.abs(np.asarray(fwd(Z32, m32)[0], np.float64) - ref.x)))
         med, ratio = paired_ratios({
             "scipy": lambda: scipy_iso(Z, weights=m).x, "jg": lambda: fwd(Zj, mj),
+            "jg_in_program": lambda: in_program(Zj, mj),
             "plain": lambda: plain(Zj, mj), "jg_f32": lambda: fwd(Z32, m32)}, "scipy")
+        med["jg_in_program"] /= REPS_IN + 1
+        ratio["jg_in_program"] /= REPS_IN + 1
         kept, iters = kernel_work(Z)
         row = {"kind": "step_data", "case": name, "n": int(Z.size),
                "pools": int(ref.blocks.size - 1), "kept_chunk_fraction": kept,
                "kernel_iterations_per_element": iters,
-               "seconds": med, "ratio_to_scipy": ratio, "max_abs_err_vs_scipy": err,
+               "seconds": med, "ratio_to_scipy": ratio, "calls_in_program": REPS_IN + 1,
+               "max_abs_err_vs_scipy": err,
                "same_pools_as_scipy": same_pools, "max_abs_err_f32_vs_scipy_f64": err32}
         rows.append(row)
         print(f"{name:44s} {row['pools']:7d} {kept:6.3f} {iters:6.3f} "
-              f"{med['scipy'] * 1e6:9.1f} {ratio['jg']:6.2f} {ratio['plain']:6.2f} "
-              f"{ratio['jg_f32']:7.2f}")
+              f"{med['scipy'] * 1e6:9.1f} {ratio['jg']:6.2f} {ratio['jg_in_program']:7.2f} "
+              f"{ratio['plain']:6.2f} {ratio['jg_f32']:7.2f}")
     return rows
 
 
@@ -364,7 +380,7 @@ def main(argv=None):
             "naive lax.while_loop PAV (jit)": lambda: naive(yj, wj),
             "naive single-loop PAV (jit)": lambda: naive1(yj, wj)})
         for k in ("jgranular forward, in-program", "jgranular VJP, in-program"):
-            fast[k] /= REPS_IN
+            fast[k] /= REPS_IN + 1  # the first call and REPS_IN in the loop
         t_sc = fast["scipy isotonic_regression (C++)"]
         cands = list(fast.items())
         # jaxopt's PAV runs in Python without numba (its numba path fails on current JAX):

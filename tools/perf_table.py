@@ -330,12 +330,23 @@ def row_projection_step(res):
     r = [h["ratio_to_scipy"]["jg"] for h in het]
     plain = [h["ratio_to_scipy"]["plain"] for h in het]
     t = TARGETS["projection_step"]
+    inside = [h["ratio_to_scipy"].get("jg_in_program") for h in het]
+    if None in inside:  # a run from before the in-program timing
+        return [f"projection of a heterogeneous step's data, N = {count(het[0]['n'])}, steps "
+                f"{' / '.join(steps)}",
+                times(*(h["seconds"]["jg"] for h in het)),
+                "scipy " + times(*(h["seconds"]["scipy"] for h in het)),
+                ratios(*r) + " (plain kernel " + ratios(*plain) + ")",
+                f"≤ {target(t)}× " + verdicts(at_most(v, t) for v in r)], [name]
     return [f"projection of a heterogeneous step's data, N = {count(het[0]['n'])}, steps "
-            f"{' / '.join(steps)}",
-            times(*(h["seconds"]["jg"] for h in het)),
+            f"{' / '.join(steps)}: one call / inside a program (the stepper's call, "
+            f"{het[0].get('calls_in_program', '?')} calls in a loop)",
+            times(*(h["seconds"]["jg"] for h in het)) + " / "
+            + times(*(h["seconds"]["jg_in_program"] for h in het)),
             "scipy " + times(*(h["seconds"]["scipy"] for h in het)),
-            ratios(*r) + " (plain kernel " + ratios(*plain) + ")",
-            f"≤ {target(t)}× " + verdicts(at_most(v, t) for v in r)], [name]
+            ratios(*r) + " / " + ratios(*inside) + " (plain kernel " + ratios(*plain) + ")",
+            f"≤ {target(t)}× " + verdicts(at_most(v, t) for v in r) + " / "
+            + verdicts(at_most(v, t) for v in inside)], [name]
 
 
 def row_vjp(res):
