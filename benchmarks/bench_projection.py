@@ -274,11 +274,19 @@ def step_data_rows(quick):
             return isotonic_with_starts(y + 0.0 * r[0][0], w)
         return lax.fori_loop(0, REPS_IN, one, isotonic_with_starts(y, w))
 
+    # its vectorised part alone, the same way: the chunks' statistics and the two loops that
+    # classify them (``_pav._classify``), which every call pays whatever the kernel then does
+    @jax.jit
+    def classify_in_program(y, w):
+        def one(i, r):
+            return _pav._classify(*_pav._chunks(y + 0.0 * r[2][0], w), True)
+        return lax.fori_loop(0, REPS_IN, one, _pav._classify(*_pav._chunks(y, w), True))
+
     rows = []
     print("\nthe stepper's own data (Z − X̃ before a step's projection), float64 unless "
           "said; ratio = median over rounds of time / scipy's time in the round")
     print(f"{'case':44s} {'pools':>7s} {'kept':>6s} {'iter/n':>6s} {'scipy µs':>9s} "
-          f"{'jg':>6s} {'in prog':>7s} {'plain':>6s} {'jg f32':>7s}")
+          f"{'jg':>6s} {'in prog':>7s} {'classif':>7s} {'plain':>6s} {'jg f32':>7s}")
     for name, scene, force, dt, k in step_data_cases(quick):
         Z, m = next_step_data(scene, force, dt, k)
         ref = scipy_iso(Z, weights=m)
@@ -293,9 +301,11 @@ def step_data_rows(quick):
         med, ratio = paired_ratios({
             "scipy": lambda: scipy_iso(Z, weights=m).x, "jg": lambda: fwd(Zj, mj),
             "jg_in_program": lambda: in_program(Zj, mj),
+            "classify_in_program": lambda: classify_in_program(Zj, mj),
             "plain": lambda: plain(Zj, mj), "jg_f32": lambda: fwd(Z32, m32)}, "scipy")
-        med["jg_in_program"] /= REPS_IN + 1
-        ratio["jg_in_program"] /= REPS_IN + 1
+        for k in ("jg_in_program", "classify_in_program"):
+            med[k] /= REPS_IN + 1
+            ratio[k] /= REPS_IN + 1
         kept, iters = kernel_work(Z)
         row = {"kind": "step_data", "case": name, "n": int(Z.size),
                "pools": int(ref.blocks.size - 1), "kept_chunk_fraction": kept,
@@ -306,6 +316,7 @@ def step_data_rows(quick):
         rows.append(row)
         print(f"{name:44s} {row['pools']:7d} {kept:6.3f} {iters:6.3f} "
               f"{med['scipy'] * 1e6:9.1f} {ratio['jg']:6.2f} {ratio['jg_in_program']:7.2f} "
+              f"{ratio['classify_in_program']:7.2f} "
               f"{ratio['plain']:6.2f} {ratio['jg_f32']:7.2f}")
     return rows
 
