@@ -157,6 +157,36 @@ def test_float32_projection_near_tie_is_merged_and_exactly_monotone():
     assert np.max(np.abs(S - ref)) <= allowed
 
 
+@pytest.mark.slow
+def test_float32_residual_build_needs_no_repair_on_the_heterogeneous_scene(monkeypatch):
+    # the stepper's data of the heterogeneous scene (N = 1e5, float32): with plain running
+    # sums Σ w·y the build puts the congested zone's mean ~1e-4 off and keeps the zone apart
+    # from its neighbour, so the fill flags an inversion and the repair runs; the residual
+    # build (sums about each block's first value) pools as the exact means do: no flag
+    from jgranular import _pav
+    from jgranular._projection import compressed_map
+
+    scene = jg.heterogeneous(100_000, dtype=jnp.float32)
+    force = jg.SwitchingForce(0.5, jnp.inf, x_switch=0.5)
+    dt = 1e-2
+    Xt = compressed_map(scene.m, scene.rho_max)
+    data = []
+    for k in (10, 25, 45):
+        t = k * dt
+        tr = jg.simulate(scene, force, t, dt, save_at=[t], outputs=("X", "U_free"))
+        X, Uf = tr.X[-1], tr.U_free[-1]
+        _, dZ = force.step(jnp.float32(t), jnp.float32(dt), X, Uf, "exact")
+        data.append(X - Xt + dt * Uf + dZ)
+
+    def flags():  # a fresh program each time (the kernel's choice of sums is static)
+        run = jax.jit(lambda y: _pav._serial_chunked(y, scene.m, False, True, check=True))
+        return [bool(run(y)[-1]) for y in data]
+
+    assert flags() == [False] * 3
+    monkeypatch.setattr(_pav, "_resid", lambda accurate, y: False)
+    assert any(flags())  # the plain sums: the repair would run
+
+
 def test_float32_near_tie_found_by_the_kernel_on_the_stepper_path():
     # the same near-tie without barriers (the stepper's call): the kernel's fill reports the
     # inversion of the re-summed means itself (no pass over the result), and the repair
