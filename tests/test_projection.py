@@ -365,3 +365,41 @@ def test_project_jacobian_is_block_averaging():
     Jy, _ = closed_form_jacobians(Z - Xt, m)
     np.testing.assert_allclose(J, Jy, atol=1e-13)
     assert (Jy > 0).sum() > 31  # at least one non-trivial pool
+
+
+@pytest.mark.parametrize("n", [700, 5003])
+def test_stepper_call_derivatives_on_the_chunked_paths(n):
+    # isotonic_with_starts (the stepper's call) on data that take the kernel's chunked paths
+    # (n ≥ 512: never-rising chunks as units; n ≥ 4096: clean chunks too): the pools are
+    # scipy's, S matches isotonic_with_pools, the JVP is the block averaging over those
+    # pools, the VJP its transpose, and vmap gives the same rows
+    from jgranular._projection import isotonic_with_starts
+
+    rng = np.random.default_rng(n)
+    y = np.sort(rng.uniform(0, 1, n))
+    for a in (n // 5, n // 2):  # compressed blocks: descending runs inside sorted data
+        b = a + n // 10
+        y[a:b] = np.linspace(y[a] + 0.02, y[a] - 0.02, b - a)
+    w = rng.uniform(0.5, 2.0, n)
+    ref = scipy_isotonic(y, weights=w)
+    yj, wj = jnp.asarray(y), jnp.asarray(w)
+    S, starts = jax.jit(isotonic_with_starts)(yj, wj)
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(starts)), ref.blocks[:-1])
+    np.testing.assert_allclose(np.asarray(S), ref.x, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(np.asarray(S), np.asarray(isotonic_with_pools(yj, wj)[0]))
+    ids = np.cumsum(np.asarray(starts)) - 1
+    dy, dw, u = (rng.standard_normal(n) for _ in range(3))
+    W = np.bincount(ids, w)
+    expected = (np.bincount(ids, w * dy + dw * (y - ref.x)) / W)[ids]
+    f = jax.jit(lambda y, w: isotonic_with_starts(y, w)[0])
+    _, Jv = jax.jvp(f, (yj, wj), (jnp.asarray(dy), jnp.asarray(dw)))
+    np.testing.assert_allclose(np.asarray(Jv), expected, rtol=0, atol=1e-12)
+    gy, gw = jax.vjp(f, yj, wj)[1](jnp.asarray(u))
+    lhs, rhs = float(np.dot(u, np.asarray(Jv))), float(np.dot(gy, dy) + np.dot(gw, dw))
+    assert abs(lhs - rhs) <= 1e-11 * (1 + abs(lhs)) and abs(lhs) > 1e-3
+    Y = jnp.stack([yj, yj[::-1], yj + 0.5])
+    Sb, startsb = jax.vmap(isotonic_with_starts, in_axes=(0, None))(Y, wj)
+    for r in range(3):
+        Sr, sr = isotonic_with_starts(Y[r], wj)
+        np.testing.assert_allclose(np.asarray(Sb[r]), np.asarray(Sr), rtol=0, atol=1e-13)
+        np.testing.assert_array_equal(np.asarray(startsb[r]), np.asarray(sr))
