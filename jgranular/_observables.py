@@ -13,12 +13,6 @@ from ._sums import segmented_cumsum
 __all__ = ["EulerianFields", "eulerian", "momentum"]
 
 
-def starts_from_ids(ids):
-    """Pool-start flags [n] (True at the first element of each pool) from block ids."""
-    return jnp.concatenate([jnp.ones(ids.shape[:-1] + (1,), bool), ids[..., 1:] != ids[..., :-1]],
-                           axis=-1)
-
-
 def ids_from_starts(starts):
     return jnp.cumsum(starts.astype(jnp.int32), axis=-1) - 1
 

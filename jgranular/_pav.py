@@ -156,6 +156,11 @@ class _Units:
         return jnp.where(unit, i & ~(_CHUNK - 1), i)
 
 
+def _value(y, w, units, i):
+    """The value of the element or unit at slot i (a block's anchor in ``resid`` mode)."""
+    return _rd(y, i) if units is None else units.read(y, w, i)[0]
+
+
 def _serial_build(y, w, start, row_len=None, length=None, units=None, resid=False):
     """Stack-based PAV over a 1-D sequence; blocks recorded in (sol, bid).
 
@@ -178,9 +183,6 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None, resid=Fals
     dt = y.dtype
     n_i = _I32(n) if length is None else length
     barriers = start is not None or row_len is not None
-
-    def value(i):  # the anchor of a block starting at slot i
-        return _rd(y, i) if units is None else units.read(y, w, i)[0]
 
     def merge_loop(floor, carry):
         # Merge the current block (f, S, W) with the top of the stack
@@ -212,7 +214,7 @@ def _serial_build(y, w, start, row_len=None, length=None, units=None, resid=Fals
             ft = _rd(bid, e)
             Wt = jnp.where(ft < e, _rd(sol, ft), _rd(w, e))
             if resid:
-                anchors = [a, value(ft)]
+                anchors = [a, _value(y, w, units, ft)]
             return f, S, W, St, Wt, ft, sol, bid, *anchors
 
         return lax.while_loop(cond, body, carry)
@@ -372,7 +374,7 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
         W = jnp.where(f < e, _rd(sol, f), _rd(w, e))
         m = S / W
         if resid:  # the residual sum about the block's anchor
-            m = m + (_rd(y, f) if units is None else units.read(y, w, f)[0])
+            m = m + _value(y, w, units, f)
         return e, f, m, W, j - 1, sol, bid, wsum, *order
 
     # every element is written; ones, not zeros: a second zeros broadcast would be merged with
@@ -429,8 +431,8 @@ def _chunks(y, w):
 def _chunk_stats(Y, Wp):
     """Per chunk [r]: (rises, min, max, total weight, Σ w·(y − y_first)).
 
-    One variadic reduction (one pass over the data with five accumulators; five separate
-    reductions of XLA:CPU cost about twice as much).  The results must be consumed by a
+    One variadic reduction (one pass over the data with five accumulators; XLA:CPU does not
+    merge five separate reductions into one pass).  The results must be consumed by a
     loop (``_classify``): fused into a consumer over the elements, the reductions would be
     recomputed for every element.
     """
@@ -492,29 +494,21 @@ def _classify(Y, Wp, pad, clean):
     return out[3:]
 
 
-def _kernel_rows(Yk, Wk, unit, length, with_weights, accurate, code=None, means=None,
-                 starts=False, check=False):
-    """The serial kernel on rows [cap, _CHUNK] of chunks in order, up to ``length``
-    elements, the rows flagged ``unit`` [cap] as one unit each: its first slot stands for
-    it with the chunk's mean and total weight.
+def _kernel_rows(Yk, Wk, length, with_weights, accurate, code, mean, weight, starts=False,
+                 check=False):
+    """The serial kernel on rows [r, _CHUNK] of chunks in order, up to ``length`` (>= 1)
+    elements, each chunk as ``code`` says (``_Units``; ``mean``, ``weight`` [r] for the
+    units of code 2).
 
-    ``code`` and ``means`` ((mean, weight) [cap]), if the caller has them, replace
-    ``unit`` (see ``_Units``).  Returns (solution, block ids from 0 (``starts``: pool-start
-    flags as int32), [pool weights], [with ``check``: ``_serial_fill``'s flag]) as
-    [cap, _CHUNK] arrays with a unit's values at its first slot only (``_spread`` copies
-    them over its row).
+    Returns (solution, block ids from 0 (``starts``: pool-start flags as int32), [pool
+    weights], [with ``check``: ``_serial_fill``'s flag]) as [r, _CHUNK] arrays with a unit's
+    values at its first slot only (``_spread`` copies them over its row).
     """
     cap, c = Yk.shape
-    if code is None:
-        _, _, _, wsum_k, dev = _chunk_stats(Yk, Wk)
-        means = (Yk[:, 0] + dev / wsum_k, wsum_k)
-        code = jnp.where(unit, 2, 0).astype(_I32)
-    units = _Units(code, *means)
+    units = _Units(code, mean, weight)
     y, w = Yk.reshape(-1), Wk.reshape(-1)
-    # length 1 when nothing is kept: the build then does nothing, the fill writes nothing
     resid = _resid(accurate, y)
-    sol, bid, f, m, W = _serial_build(y, w, None, length=jnp.maximum(length, 1), units=units,
-                                      resid=resid)
+    sol, bid, f, m, W = _serial_build(y, w, None, length=length, units=units, resid=resid)
     sol, bid, *rest = _serial_fill(sol, bid, w, f, m, W, with_weights,
                                    y if accurate else None, length=length, units=units,
                                    starts=starts, check=check, resid=resid)
@@ -540,7 +534,7 @@ def _serial_chunked(y, w, with_weights, accurate, clean=True, starts=False, chec
       the means increase), so the chunk enters the kernel as one *unit*: its mean and
       total weight, one iteration instead of ``_CHUNK``.
     - *clean* (with ``clean``): strictly increasing, its first element above every element
-      before it and its last below every element after it (``_bounds``).  A pool's mean
+      before it and its last below every element after it (``_classify``).  A pool's mean
       lies between its elements, so no pool can reach into a clean chunk: each of its
       elements is its own pool.  It too enters the kernel as one unit, its first element
       (value and weight) standing for the chunk: the unit is compared with the block
@@ -561,18 +555,18 @@ def _serial_chunked(y, w, with_weights, accurate, clean=True, starts=False, chec
     c = _CHUNK
     Y, Wp, pad = _chunks(y, w)
     code, before, mean, weight = _classify(Y, Wp, pad, clean)
-    sol, ids, *wsum = _kernel_rows(Y, Wp, None, jnp.asarray(n, _I32), with_weights, accurate,
-                                   code, (mean, weight), starts, check)
+    sol, ids, *wsum = _kernel_rows(Y, Wp, jnp.asarray(n, _I32), with_weights, accurate,
+                                   code, mean, weight, starts, check)
     order = wsum[int(with_weights):]
     wsum = wsum[:int(with_weights)]
-    unit = (code != 0)[:, None]
+    unit = code != 0
     col = jnp.arange(c, dtype=_I32)[None, :]
-    sol = jnp.where(unit, sol[:, :1], sol)
-    wsum = [jnp.where(unit, v[:, :1], v) for v in wsum]
+    sol = _spread(unit, sol)
+    wsum = [_spread(unit, v) for v in wsum]
     if starts:  # a unit's pool can only start at its first slot
-        ids = jnp.where(unit, (col == 0) & (ids[:, :1] != 0), ids != 0)
+        ids = jnp.where(unit[:, None], (col == 0) & (ids[:, :1] != 0), ids != 0)
     else:
-        ids = jnp.where(unit, ids[:, :1], ids)
+        ids = _spread(unit, ids)
     if clean:
         # a clean chunk is one pool in the kernel and c pools here, exactly its own values
         is_clean = (code == 1)[:, None]

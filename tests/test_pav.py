@@ -566,15 +566,23 @@ def test_descending_chunks_as_units(n, dtype):
 
 
 def test_units_and_elements_give_the_same_pools():
-    # _kernel_rows directly: the same rows with and without the unit flags
+    # _kernel_rows directly: the same rows with the descending chunks as units (code 2,
+    # their mean and weight) and with every chunk element by element (code 0)
     from jgranular._pav import _CHUNK, _kernel_rows, _spread
     rng = np.random.default_rng(7)
     y, w = _step_like(64 * _CHUNK, [(300, 1200), (1500, 1520)], rng)
     Y, W = jnp.asarray(y).reshape(64, _CHUNK), jnp.asarray(w).reshape(64, _CHUNK)
     desc = jnp.asarray(_rows_desc(y))
     assert 10 <= int(desc.sum()) < 64
-    run = jax.jit(lambda u: [_spread(u, a) for a in
-                             _kernel_rows(Y, W, u, jnp.int32(y.size), True, False)])
+    weight = W.sum(axis=1)
+    mean = (W * Y).sum(axis=1) / weight
+
+    def run(u):
+        code = jnp.where(u, 2, 0).astype(jnp.int32)
+        return [_spread(u, a) for a in _kernel_rows(Y, W, jnp.int32(y.size), True, False,
+                                                    code, mean, weight)]
+
+    run = jax.jit(run)
     (s1, b1, w1), (s0, b0, w0) = run(desc), run(jnp.zeros_like(desc))
     np.testing.assert_array_equal(b1, b0)
     np.testing.assert_allclose(s1, s0, rtol=1e-13, atol=1e-14)
