@@ -61,14 +61,20 @@ def _run(d):
             f"{m['load_avg_1min_at_start']:.1f}" + ("" if end is None else f" → {end:.1f}"))
 
 
+def _head(name, d, header, rule):
+    """A table's first lines: the run it comes from, its header and its rule."""
+    return [f"Run: `{name}.json`, {_run(d)}.", "", header, rule]
+
+
 # --- projection.md ------------------------------------------------------------------------
 
 def step_table(results_dir):
     st = _load(results_dir, "projection_step")
-    out = [f"Run: `projection_step.json`, {_run(st)}.", "",
-           "| data | N | pools | not clean | iterations / N | scipy | **jgranular, one call** "
-           "| in a program | its classification, in a program | plain kernel | float32, one call |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = _head("projection_step", st,
+                "| data | N | pools | not clean | iterations / N | scipy | "
+                "**jgranular, one call** | in a program | its classification, in a program | "
+                "plain kernel | float32, one call |",
+                "|---|---|---|---|---|---|---|---|---|---|---|")
     for r in st["rows"]:
         case = r["case"]
         name = case.split(" N=")[0] + (", " + case.split(", ", 1)[1] if ", " in case else "")
@@ -99,10 +105,10 @@ def _forward_rows(results_dir):
 
 def forward_table(results_dir):
     p, by_n = _forward_rows(results_dir)
-    out = [f"Run: `projection.json`, {_run(p)}.", "",
+    out = _head("projection", p,
            "| N | scipy (C++) | **jgranular forward** | jgranular VJP | forward, in-program | "
            "VJP, in-program | host `pav_scipy` | naive nested-loop | naive single-loop |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|")
     for n, row in by_n.items():
         cells = [_us(row[_FORWARD[0]]["seconds"])]
         for m in _FORWARD[1:]:
@@ -152,9 +158,9 @@ def results_table(results_dir):
     d = _load(results_dir, "simulation")
     q, cv, sv = d["quadratures"], d["cvxopt"], d["jgranular_save_every_step"]
     steps = d["config"]["steps"]
-    out = [f"Run: `simulation.json`, {_run(d)}.", "",
-           "| implementation | quadrature | run | per step | compile |",
-           "| --- | --- | --- | --- | --- |"]
+    out = _head("simulation", d,
+                "| implementation | quadrature | run | per step | compile |",
+                "| --- | --- | --- | --- | --- |")
     for k in ("left", "exact"):
         out.append(f"| jgranular `simulate` (jit, `lax.scan`) | {k} | "
                    f"{_spread(q[k]['jgranular_run'])} | "
@@ -204,10 +210,10 @@ def ensembles_table(results_dir):
 
 def scale_table(results_dir):
     s = _load(results_dir, "simulation_scale")
-    out = [f"Run: `simulation_scale.json`, {_run(s)}.", "",
-           "| scene | N | steps | numpy + scipy | jgranular float64 | jgranular float32 | "
-           "**f64 / numpy** | **f32 / f64** | max \\|ΔX\\| f64, f32 vs numpy |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = _head("simulation_scale", s,
+                "| scene | N | steps | numpy + scipy | jgranular float64 | jgranular float32 | "
+                "**f64 / numpy** | **f32 / f64** | max \\|ΔX\\| f64, f32 vs numpy |",
+                "|---|---|---|---|---|---|---|---|---|")
     for r in s["rows"]:
         md = r["median_s"]
         out.append(f"| {r['description']} | {r['n']} | {r['steps']} | {_ms(md['numpy'])} | "
