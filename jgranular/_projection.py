@@ -55,14 +55,14 @@ def _pav_accurate(y, w, start, with_weights=False, starts=False):
     Returns ``(S, ids)`` (``starts``: pool-start flags instead of ids), and with
     ``with_weights`` each element's pool weight ``W`` too.
 
-    The kernel accumulates each pool's weighted sum Σ w·y in one running update and divides
-    once, so in float32 a pool's mean is off by up to ~k·eps of the data's magnitude, k its
-    size, and the bias recurs every step (what it did to a float32 run:
+    The plain kernel accumulates each pool's weighted sum Σ w·y in one running update and
+    divides once, so in float32 a pool's mean would be off by up to ~k·eps of the data's
+    magnitude, k its size, and the bias would recur every step (what it did to a float32 run:
     ``docs/implementation.md``). Below float64 the kernel runs in its accurate mode
-    (``_pav.pav(..., accurate=True)``): while it writes each pool it re-sums the pool's weight
-    and the weighted residuals y − S (as small as the spread of the data in the pool, not as
-    large as the data) with Kahan compensation (error a few eps), and corrects the mean by
-    their ratio; elements that the kernel skips as pools of their own are exact already.
+    (``_pav.pav(..., accurate=True)``): while it writes each pool of more than one element or
+    unit it re-sums the pool's weight and the weighted residuals y − S (as small as the
+    spread of the data in the pool, not as large as the data) with Kahan compensation (error
+    a few eps), and corrects the mean by their ratio.
     Its build keeps each pool's sum about the pool's first value (``_pav._serial_build``,
     ``resid``), so it pools as the exact means would but for true near-ties. Where the
     corrected means of two neighbouring pools still come out of order (the kernel's
