@@ -21,17 +21,21 @@ condition of the strictly convex Φ(G) = Σ ε q(0) e^{G/ε} − G·q(Z) + (h/2)
 Hessian diag(q/ε) + hA is tridiagonal: O(n) per Newton iteration. As ε → 0 it becomes
 G ≤ 0, q ≥ 0, qG = 0 for S^{n+1} = P(Z): the adhesion step (asymptotic preserving).
 
-Newton starts from that limit, or from the prediction 2G^n − G^{n−1} (G^{n−1} is carried)
-where that is nearer the root (``_newton``). The limit costs one projection, skipped when Z
-is strictly in order (G from its multipliers on closed gaps and ε ln(q_P/q(0)) on open
-ones). Newton solves, row by row, the exponential form of the equation (rows whose
-right-hand side b = q(Z) − hAG is ≤ εhA_jj: closing gaps, where it is linear in G) or its
-logarithmic form G_j = ε ln(b_j/q_j(0)) (b_j > εhA_jj, where the exponential form would
-overshoot by a factor b/q; only where ln(b/q) ≤ GROWTH, which its capped step reaches; a gap
-far above a target below εhA_jj is sent down to it in log form, where the exponential form
-would lower it one e-fold an iteration); all share the root, and the iteration matrix is
-still diag(w) + hA, symmetric and tridiagonal. It stops when the update is below √eps/100
-relative (the next one would be at round-off) or after ``MAX_NEWTON`` iterations.
+Newton starts from the prediction 4G^n − 6G^{n−1} + 4G^{n−2} − G^{n−3} (cubic
+extrapolation; the three earlier G are carried) and, where that is found far from the root
+(an iteration moves some G by more than GROWTH·ε: a contact made or released at small ε; or
+no convergence in RESTART iterations), starts again from that limit (``_newton``). The limit
+costs one projection, skipped when Z is strictly in order (G from its multipliers on closed
+gaps and ε ln(q_P/q(0)) on open ones), so it is computed only on those steps. Newton solves,
+row by row, the exponential form of the equation (rows whose right-hand side
+b = q(Z) − hAG is ≤ εhA_jj: closing gaps, where it is linear in G) or its logarithmic form
+G_j = ε ln(b_j/q_j(0)) (b_j > εhA_jj, where the exponential form would overshoot by a factor
+b/q; only where ln(b/q) ≤ GROWTH, which its capped step reaches; a gap far above a target
+below εhA_jj is sent down to it in log form, where the exponential form would lower it one
+e-fold an iteration); all share the root, and the iteration matrix is still diag(w) + hA,
+symmetric and tridiagonal. It stops on an update below √eps/100 relative (a capped one does
+not count as small), on a residual at that tolerance, when the last two updates put the
+remaining error there, or after ``MAX_NEWTON`` iterations.
 
 Derivatives (both modes, w.r.t. ε, the data and the force) come from the implicit function
 theorem through ``lax.custom_root``: the tangent solves the tridiagonal linearisation
@@ -55,6 +59,8 @@ from ._projection import isotonic_with_pools
 __all__ = ["Lubrication", "MAX_NEWTON"]
 
 MAX_NEWTON = 64  # Newton iterations per step at most (measured: 1–3 typical, ~20 at contacts)
+RESTART = 3  # Newton iterations from the prediction before it starts again from the limit
+PREDICTED, FAR, LIMIT = 0, 1, 2  # the phases of a step's Newton: from the prediction, or the limit
 GROWTH = 30.0  # a gap grows at most by e^GROWTH in one Newton iteration (overshoot guard)
 ROWS = 4  # rows per iteration of the Thomas loops (measured on XLA:CPU; 8 is far slower)
 
@@ -127,7 +133,7 @@ class Lubrication(mem.MemoryModel):
         # +inf marks a side without a wall
         log_q0 = jnp.where(active, jnp.log(jnp.where(active, q0, 1.0)), jnp.inf)
         keep_U, keep_G = mem.wants(outputs)
-        return (S0, G, U0, log_q0, G), (S0, U0 if keep_U else None, G if keep_G else None)
+        return (S0, G, U0, log_q0, (G, G, G)), (S0, U0 if keep_U else None, G if keep_G else None)
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
         keep_U, keep_G = mem.wants(outputs)
@@ -137,7 +143,7 @@ class Lubrication(mem.MemoryModel):
 
     def advance(self, sys, state, t0, h, force, quadrature):
         """One step: (the new state, the number of Newton iterations it took)."""
-        S, G, U_free, log_q0_inf, G_old = state
+        S, G, U_free, log_q0_inf, past = state
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
@@ -146,19 +152,26 @@ class Lubrication(mem.MemoryModel):
         log_q0 = jnp.where(active, log_q0_inf, 0.0)
         # the free flight of the gaps, from the carried (exact, unresolvable) gaps
         qZ = jnp.where(active, jnp.exp(log_q0 + G / eps) + diff_op(v), 0.0)
-        moving = h > 0  # padding steps of the driver have h = 0
-        hs = jnp.where(moving, h, 1.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
-        G_lim = lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
-        # the predictor: G extrapolated linearly from the last two steps (G is smooth in time
-        # away from contacts: one Newton iteration fewer than from G^n at ε = 1e-3)
-        G_pred = lax.stop_gradient(2 * G - G_old)
-        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_lim, G_pred)
-        S_new = Z - hs * minv * diff_adj(G_new)
-        S, G, G_old = (jnp.where(moving, S_new, S), jnp.where(moving, G_new, G),
-                       jnp.where(moving, G, G_old))
-        U_free = U_free + dU
-        return (S, G, U_free, log_q0_inf, G_old), jnp.where(moving, iterations, 0)
+        # the prediction: G extrapolated cubically from the last four steps (G is smooth in
+        # time away from contacts; on the benchmark's two blocks at ε = 1e-3, 1.62 Newton
+        # iterations a step, where the quadratic took 1.83 and the linear 2G^n − G^{n−1} 2.32)
+        G1, G2, G3 = past
+        G_pred = 4 * (G + G2) - 6 * G1 - G3
+        # a padding step of the driver (h = 0) leaves the state as it is: S and U_free by
+        # themselves (v = 0), G and its history by selection (its equation is solved at
+        # h = 1, unused)
+        moving = h > 0
+        hs = jnp.where(moving, h, 1.0)
+
+        def limit():
+            return lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
+
+        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_pred, limit)
+        G_new, past = jax.tree_util.tree_map(lambda new, old: jnp.where(moving, new, old),
+                                             (G_new, (G, G1, G2)), (G, past))
+        S_new = Z - h * minv * diff_adj(G_new)
+        return (S_new, G_new, U_free + dU, log_q0_inf, past), iterations * moving
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, G = frames
@@ -252,35 +265,38 @@ def _cumsum(x):
     return jnp.concatenate([zero[None], lax.scan(add, zero, x)[1]])
 
 
-def thomas(dl, d, du, b):
-    """x [N] with (dl, d, du) x = b: Thomas' algorithm, no pivoting, in two scalar scans of
-    ``ROWS`` rows an iteration.
+def thomas(dl, du):
+    """solve(d, b): x [N] with (dl, d, du) x = b, for the fixed off-diagonals dl, du (dl[0]
+    and du[-1] unused): Thomas' algorithm, no pivoting, in two scalar scans of ``ROWS`` rows
+    an iteration; what depends on dl and du alone is laid out once, for every solve.
 
     The Newton matrices here, diag(w) + hA with w ≥ 0 and A = D M⁻¹ Dᵀ, are symmetric
     positive definite (semi-definite only when every gap is closed between two walls), and
     elimination without pivoting is backward stable for them. On XLA:CPU this costs about
     half of LAPACK's gtsv behind ``lax.linalg.tridiagonal_solve`` at N = 2000 (the loop's
-    scalar work is the floor; more than 4 rows an iteration compile to far slower code)."""
-    n, k = b.shape[0], ROWS
+    scalar work is the floor; more than 4 rows an iteration compile to far slower code). The
+    elimination carries the pivot's inverse, 1/p_i = 1/(d_i − dl_i du_{i−1}/p_{i−1}), with the
+    products dl_i du_{i−1} formed ahead: one multiplication fewer on the serial chain."""
+    n, k = du.shape[0], ROWS
     pad = -n % k
 
     def rows(x, fill):
         return jnp.concatenate([x, jnp.full((pad,), fill, x.dtype)]).reshape(-1, k)
 
-    def forward(carry, row):
-        c_prev, y_prev = carry
-        a, dd, c, r = row
-        cs, ys = [], []
-        for i in range(k):
-            inv = 1.0 / (dd[i] - a[i] * c_prev)
-            c_prev, y_prev = c[i] * inv, (r[i] - a[i] * y_prev) * inv
-            cs.append(c_prev)
-            ys.append(y_prev)
-        return (c_prev, y_prev), (jnp.stack(cs), jnp.stack(ys))
+    zero = jnp.zeros((), du.dtype)
+    a, c = rows(dl, 0.0), rows(du, 0.0)
+    e2 = rows(dl * jnp.concatenate([zero[None], du[:-1]]), 0.0)
 
-    zero = jnp.zeros((), b.dtype)
-    _, (c, y) = lax.scan(forward, (zero, zero),
-                         (rows(dl, 0.0), rows(d, 1.0), rows(du, 0.0), rows(b, 0.0)))
+    def forward(carry, row):
+        inv_prev, y_prev = carry
+        e, a, dd, r = row
+        invs, ys = [], []
+        for i in range(k):
+            inv_prev = 1.0 / (dd[i] - e[i] * inv_prev)
+            y_prev = (r[i] - a[i] * y_prev) * inv_prev
+            invs.append(inv_prev)
+            ys.append(y_prev)
+        return (inv_prev, y_prev), (jnp.stack(invs), jnp.stack(ys))
 
     def backward(x_next, row):
         c, y = row
@@ -290,38 +306,68 @@ def thomas(dl, d, du, b):
             xs[i] = x_next
         return x_next, jnp.stack(xs)
 
-    return lax.scan(backward, zero, (c, y), reverse=True)[1].reshape(-1)[:n]
+    def solve(d, b):
+        _, (inv, y) = lax.scan(forward, (zero, zero), (e2, a, rows(d, 1.0), rows(b, 0.0)))
+        return lax.scan(backward, zero, (c * inv, y), reverse=True)[1].reshape(-1)[:n]
+
+    return solve
 
 
-def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
+def _top(dtype):
+    """ln of the largest gap an iteration may reach: e^600 in float64; e^44 below (q/ε
+    stays finite in float32 for ε down to 1e-19)."""
+    info = np.finfo(dtype)
+    return 600.0 if info.bits >= 64 else 0.5 * float(np.log(info.max))
+
+
+def _maxima(*xs):
+    """The maxima of equally shaped arrays in one variadic reduction: one loop over the
+    data (XLA:CPU turns a lone max into a tree of three kernels, about 3× slower at n = 2000)."""
+    init = tuple(jnp.asarray(-jnp.inf, x.dtype) for x in xs)
+    return lax.reduce(xs, init, lambda u, v: tuple(map(jnp.maximum, u, v)), (0,))
+
+
+def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     """Newton on the step's equation, row by row in exponential or logarithmic form, from
-    the ε → 0 limit G_lim or the prediction G_prev (2G^n − G^{n−1}); (G, the number of
-    iterations, as a float: custom_root gives its aux a tangent).
+    the prediction G_pred, or from the ε → 0 limit ``limit()`` where the prediction is far;
+    (G, the number of iterations, as a float: custom_root gives its aux a tangent).
 
-    The start is G_prev where it is nearer the root (smaller residual, relative to its
-    terms) and no gap's G differs from the limit's by more than GROWTH·ε; the limit
-    otherwise. The limit is right where contacts are made, held or released at small ε
-    (from G_prev a gap released from deep contact would open only by e^GROWTH an
-    iteration); G_prev where ε is large (G is smooth in time: from 2G^n − G^{n−1}, 1.2
-    iterations a step at ε = 1 on the two blocks at density 0.99, N = 2000, where G^n took
-    2.0)."""
+    The prediction is far when an iteration from it moves some G by more than GROWTH·ε (a
+    gap released from deep contact, which the capped steps would crawl to at e^GROWTH an
+    iteration, or a contact made at small ε, where Newton lowers G slowly), or when RESTART
+    iterations have not converged. The limit is right about contacts at small ε; it is
+    computed (a projection when the free flight is out of order) only then.
+
+    It stops when
+    - the last update is below tol, relative to each G_j (down to round-off of max|G|); an
+      update cut by the GROWTH cap counts at the size it asked for, unless the cap is itself
+      below that round-off (ε below the resolution of G);
+    - or the residual is below tol, relative to its terms (relative accuracy of every gap
+      that is resolved, of hAG, the impulse, where the gap is below round-off);
+    - or the last two updates put the remaining error below tol: θ/(1 − θ)·|d_k| with
+      θ = |d_k|/|d_{k−1}| < 1, a bound for linear convergence (Newton's is quadratic);
+    - or after MAX_NEWTON iterations."""
     dl, dA, du = _hA_bands(minv, active, h)
+    solve = thomas(dl, du)
     tol = 0.01 * float(np.sqrt(np.finfo(qZ.dtype).eps))
+    floor_ulps = 64 * float(np.finfo(qZ.dtype).eps)
+    top = _top(qZ.dtype)
+    inv_eps = 1.0 / eps
 
     def evaluate(G):
-        # the terms of the residual q − b at G and its size: relative to its terms, that is
-        # relative accuracy of every gap that is resolved, of hAG (the impulse) where the
-        # gap is below round-off
-        lq = log_q0 + G / eps
+        # the terms of the residual q − b at G, and by how much each row's residual exceeds
+        # tol relative to its terms (≤ 0 everywhere: the residual is at tol; that is the
+        # relative accuracy of every gap that is resolved, of hAG, the impulse, where the
+        # gap is below round-off)
+        lq = log_q0 + G * inv_eps
         q = jnp.exp(lq)
         hAG = _hA(G, minv, active, h)
         b = qZ - hAG
         scale = q + jnp.abs(hAG) + jnp.abs(qZ)
-        ratio = jnp.abs(q - b) / jnp.where(scale > 0, scale, 1.0)
-        ratio = jnp.where(jnp.isfinite(scale), ratio, jnp.inf)
-        return lq, q, b, scale, jnp.max(jnp.where(active, ratio, 0.0))
+        excess = jnp.where(jnp.isfinite(scale), jnp.abs(q - b) - tol * scale, jnp.inf)
+        return (lq, q, b), jnp.where(active, excess, -jnp.inf)
 
-    def update(G, lq, q, b, scale):
+    def update(G, lq, q, b):
         # log form where the gap's exponential term matters at b (b/ε > h A_jj); below it
         # the row is linear in G and b is a cancellation: its log would amplify round-off.
         # Only where its capped step reaches the target (ln b − ln q ≤ GROWTH): on a closed
@@ -335,37 +381,58 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
         tgt = jnp.maximum(b, 0.5 * lo)
         lt = jnp.log(jnp.where(tgt > 0, tgt, 1.0))
         log_row = ((b > lo) & (lt - lq <= GROWTH)) | ((b <= lo) & (q > lo))
-        w = jnp.where(log_row, tgt, q) / eps
+        w = jnp.where(log_row, tgt, q) * inv_eps
         r = jnp.where(log_row, tgt * (lt - lq), b - q)
         r = jnp.where(active, r, -G)
         w = jnp.where(active, w, 0.0)
-        return thomas(dl, dA + w, du, r)
+        return solve(dA + w, r)
 
-    def body(carry):
-        G, lq, q, b, scale, _, _, k = carry
+    def iterate(carry):
+        G, lq, q, b, _, gmax, err, _, k, phase = carry
+        raw = update(G, lq, q, b)
         # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
-        d = jnp.minimum(update(G, lq, q, b, scale), GROWTH * eps)
-        # and never past q = e^600 (an iteration that has not converged stays finite)
-        d = jnp.minimum(d, eps * (600.0 - log_q0) - G)
+        d = jnp.minimum(raw, GROWTH * eps)
+        # and never past q = e^TOP (an iteration that has not converged stays finite)
+        d = jnp.minimum(d, eps * (top - log_q0) - G)
         # relative to each G_j, down to the round-off of the largest (closed gaps' G are
-        # fixed by cancellations in b = q(Z) − hAG, to round-off of |G|)
-        floor = 64 * np.finfo(G.dtype).eps * jnp.max(jnp.abs(G))
-        err = jnp.max(jnp.abs(d) / (tol * (eps + jnp.abs(G)) + floor))
+        # fixed by cancellations in b = q(Z) − hAG, to round-off of |G|); a capped update
+        # counts at the size it asked for (it has not converged), unless the cap itself is
+        # below that round-off (ε below the resolution of G: the excess is noise)
+        floor = floor_ulps * gmax
+        ask = jnp.where(GROWTH * eps > floor, raw, d)
+        size = jnp.abs(ask) / (tol * (eps + jnp.abs(G)) + floor)
         G = G + d
-        return (G, *evaluate(G), err, k + 1)
+        terms, excess = evaluate(G)
+        misfit, gmax, err_new, move = _maxima(excess, jnp.abs(G), size, jnp.abs(raw))
+        carry = (G, *terms, misfit, gmax, err_new, err, k + 1, phase)
+        # from the prediction, an iteration that moves a G by more than GROWTH·ε (a gap
+        # released from deep contact, which the capped steps would crawl to, or a new
+        # contact, where Newton lowers G slowly), or RESTART iterations without converging:
+        # the prediction was far from the root (phase FAR: start again from the limit)
+        stuck = (k + 1 >= RESTART) & cond(carry)
+        far = (phase == PREDICTED) & ((move > GROWTH * eps) | stuck)
+        return carry[:-1] + (jnp.where(far, FAR, phase),)
 
     def cond(carry):
-        *_, misfit, err, k = carry
-        # stop after a small update, or before one when the residual is already at tol
-        return (err > 1) & ~(misfit <= tol) & (k < MAX_NEWTON)
+        *_, misfit, _, err, err_prev, k, _ = carry
+        theta = err / err_prev  # 0 after the first update (err_prev = inf): no estimate
+        rest = jnp.where((theta > 0) & (theta < 1), err * theta / (1 - theta), jnp.inf)
+        return (err > 1) & ~(rest <= 1) & ~(misfit <= 0) & (k < MAX_NEWTON)
 
-    near = jnp.max(jnp.where(active, jnp.abs(G_lim - G_prev), 0.0)) <= GROWTH * eps
-    lim, prev = evaluate(G_lim), evaluate(G_prev)
-    warm = near & (prev[-1] < lim[-1])
-    start = jax.tree_util.tree_map(lambda u, v: jnp.where(warm, u, v), (G_prev, *prev),
-                                   (G_lim, *lim))
-    carry = lax.while_loop(cond, body, (*start, jnp.asarray(jnp.inf, qZ.dtype), 0))
-    return carry[0], carry[-1].astype(qZ.dtype)  # a float: custom_root's aux gets a tangent
+    inf = jnp.asarray(jnp.inf, qZ.dtype)
+
+    def begin(G, k, phase):
+        terms, excess = evaluate(G)
+        misfit, gmax = _maxima(excess, jnp.abs(G))
+        return (G, *terms, misfit, gmax, inf, inf, k, jnp.asarray(phase, jnp.int32))
+
+    # Newton from the prediction until it converges or is found far; from the limit (which
+    # is right about contacts at small ε) in that case
+    carry = lax.while_loop(lambda c: cond(c) & (c[-1] != FAR), iterate,
+                           begin(G_pred, 0, PREDICTED))
+    carry = lax.cond(carry[-1] == FAR, lambda c: begin(limit(), c[-2], LIMIT), lambda c: c, carry)
+    carry = lax.while_loop(cond, iterate, carry)
+    return carry[0], carry[-2].astype(qZ.dtype)  # a float: custom_root's aux gets a tangent
 
 
 def _tridiagonal_of(g, N, dtype):
@@ -378,22 +445,22 @@ def _tridiagonal_of(g, N, dtype):
     return dl, d, du
 
 
-def solve_gaps(log_q0, qZ, minv, active, eps, h, G_lim, G_prev):
+def solve_gaps(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     """(G^{n+1} of one step, the Newton iterations it took); G is differentiable by the
-    implicit function theorem (the starts G_lim, G_prev carry no derivative)."""
+    implicit function theorem (the starts G_pred and ``limit()`` carry no derivative)."""
     args = (log_q0, qZ, minv, active, eps, h)
 
     def f(G):
         return _residual(G, *args)
 
     def solve(_, G0):
-        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0, G_prev)
+        return _newton(*jax.tree_util.tree_map(lax.stop_gradient, args), G0, limit)
 
     def tangent_solve(g, y):
         dl, d, du = _tridiagonal_of(g, y.shape[0], y.dtype)
         return lax.linalg.tridiagonal_solve(dl, d, du, y[:, None])[:, 0]
 
-    return lax.custom_root(f, G_lim, solve, tangent_solve, has_aux=True)
+    return lax.custom_root(f, lax.stop_gradient(G_pred), solve, tangent_solve, has_aux=True)
 
 
 def newton_iterations(scene, force, t_final, dt, epsilon, quadrature="exact"):

@@ -105,8 +105,11 @@ def test_floor_through_scene_walls():
     gamma = np.asarray(traj.U_free)[stuck, 0]
     np.testing.assert_allclose(np.asarray(traj.wall_reaction)[stuck, 0], gamma, atol=1e-3)
     assert np.max(np.abs(np.asarray(traj.U)[stuck])) < 1e-3
-    t_w, q_w, _ = wall_run(1e-6, 1.0, 1e-3, 3.0)  # System built by hand: the same run
-    np.testing.assert_allclose(q[1:], q_w, atol=1e-12)
+    t_w, q_w, _ = wall_run(1e-6, 1.0, 1e-3, 3.0)  # System built by hand: the same run,
+    # up to Newton's tolerance (h is a constant there: other round-off, other stops), which
+    # the positions sum over the steps (h δG/m each). The scene's positions are reported
+    # inside the walls: a stuck particle's may lie past the wall by that drift (5e-10 here)
+    np.testing.assert_allclose(q[1:], np.maximum(q_w, 0.0), atol=1e-10)
     with pytest.raises(ValueError, match="wall"):
         jg.simulate(jg.Scene([1.0], [0.0], [0.0], walls=(-0.5, None)), force, 1.0, 0.1,
                     memory=jg.Lubrication(1e-3))
@@ -161,13 +164,44 @@ def test_no_nan_no_crossing_and_momentum(eps):
     p0 = np.sum(m * np.asarray(scene.U0))
     assert np.max(np.abs(U @ m - p0)) < 1e-12
     centre = X @ m - np.sum(m * np.asarray(scene.X0)) - np.asarray(traj.t) * p0
-    assert np.max(np.abs(centre)) < 1e-12
+    # the step conserves Σ m S to round-off; the reported X are put in order (running max),
+    # which moves a closed block by the drift of its positions from the carried gaps (the
+    # Newton residual, summed over the steps): 1.2e-12 here at ε = 1e-4
+    assert np.max(np.abs(centre)) < 5e-12
     # X in order with the widths (to round-off); G finite means every gap q0·e^{G/ε} > 0
     w = m  # rho_max = 1
     assert np.min(np.diff(X, axis=1) - 0.5 * (w[1:] + w[:-1])) > -1e-14
     # Γ_i = Σ_{j≤i} m_j (U_j − U_free,j) (no walls)
     np.testing.assert_allclose(G, np.cumsum(m * (U - np.asarray(traj.U_free)), axis=1),
                                atol=1e-13)
+
+
+def _step_residuals(scene, traj, eps, dt):
+    """|residual| of each step's equation q(0)e^{G/ε} + hAG = q^n + D(h U_free), relative
+    to the size of its terms, rebuilt in numpy from the frames (zero force, no walls, ρ* = 1,
+    one frame a step)."""
+    m, X0 = np.asarray(scene.m), np.asarray(scene.X0)
+    q0 = np.diff(X0) - 0.5 * (m[1:] + m[:-1])
+    G = np.pad(np.asarray(traj.Gamma)[:, :-1], ((0, 0), (1, 1)))  # G_0 = G_n = 0: no walls
+    U_free = np.asarray(traj.U_free)
+    impulse = (G[:, :-1] - G[:, 1:]) / m  # M⁻¹DᵀG per particle
+    hAG = dt * np.diff(impulse, axis=1)
+    terms = dt * (np.abs(G[:, :-2]) + 2 * np.abs(G[:, 1:-1]) + np.abs(G[:, 2:])) \
+        / np.minimum(m[1:], m[:-1])
+    with np.errstate(under="ignore"):
+        q = q0 * np.exp(G[:, 1:-1] / eps)
+    qZ = q[:-1] + dt * np.diff(U_free[:-1], axis=1)
+    return np.abs(q[1:] + hAG[1:] - qZ) / (q[1:] + terms[1:] + np.abs(qZ))
+
+
+@pytest.mark.parametrize("eps", [1.0, 1e-4, 1e-12])
+def test_every_step_solves_its_equation(eps):
+    """The returned G is the step's root, whichever start Newton took (the prediction, or
+    the limit after a collision at small ε): with at most one Newton iteration a step the
+    residual is 4e-3 … 1 here; converged, ~1e-11 (tolerance √eps/100 relative)."""
+    scene = _blocks().replace(U0=jnp.where(_blocks().X0 < 0, 1.0, -0.5))
+    traj = jg.simulate(scene, jg.ZeroForce(), 2.0, 1e-2, memory=jg.Lubrication(eps))
+    assert np.max(_step_residuals(scene, traj, eps, 1e-2)) < 1e-9
 
 
 def test_contact_made_for_small_eps():
