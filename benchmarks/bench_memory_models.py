@@ -48,9 +48,14 @@ def wall_scene(m=1.0):
 
 
 def wall_gap(eps, dt=1e-3, T=3.0, m=1.0):
+    """(t, the gap from the positions X − w/2 − wall, log10 of the carried gap
+    q0·e^{G/ε}, which positions cannot resolve; None at ε = 0)."""
     memory = "adhesion" if eps == 0 else jg.Lubrication(eps)
-    traj = jg.simulate(wall_scene(m), WALL_FORCE, T, dt, memory=memory, outputs=("X",))
-    return np.asarray(traj.t), np.asarray(traj.X)[:, 0] - 0.5  # X − w/2 − wall
+    traj = jg.simulate(wall_scene(m), WALL_FORCE, T, dt, memory=memory,
+                       outputs=("X",) if eps == 0 else ("X", "Gamma"))
+    log10_gap = None if eps == 0 else (
+        math.log10(Q0) + np.asarray(traj.wall_reaction)[:, 0] / (eps * math.log(10)))
+    return np.asarray(traj.t), np.asarray(traj.X)[:, 0] - 0.5, log10_gap
 
 
 def maury_gap(t):
@@ -112,16 +117,16 @@ def main():
     print("\n1. one particle at a wall (dt = 1e-3): max |gap − reference|")
     print(f"{'eps/m':>8} {'to Maury':>10} {'to Radau':>10}")
     for eps in eps_wall:
-        t, q = wall_gap(eps)
+        t, q, log10_gap = wall_gap(eps)
         ode = ode_gap(eps, t)
         row = {"eps_over_m": eps, "err_maury": float(np.max(np.abs(q - maury_gap(t)))),
                "err_ode": None if ode is None else float(np.max(np.abs(q - ode))),
-               "min_gap_log10": float(np.log10(max(q.min(), 1e-300)))}
+               "min_gap_log10": float(np.min(log10_gap))}
         wall.append(row)
         ode_s = "  (fails)" if ode is None else f"{row['err_ode']:10.2e}"
         print(f"{eps:8.0e} {row['err_maury']:10.2e} {ode_s}")
     # the floor: the ε = 0 step's own error at this dt; the rate on the points 10× above it
-    t, q = wall_gap(0)
+    t, q, _ = wall_gap(0)
     floor = float(np.max(np.abs(q - maury_gap(t))))
     print(f"{'adhesion':>8} {floor:10.2e}   (the floor: the eps = 0 step at this dt)")
     small = [r for r in wall if r["eps_over_m"] <= 1e-2 and r["err_maury"] > 10 * floor]
