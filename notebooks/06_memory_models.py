@@ -220,6 +220,8 @@ for eps in (1.0, 1e-6, 1e-12):
           f"{timed(jg.Lubrication(eps)) / base:.1f}× the adhesion step ({1e6 * base:.1f} µs)")
 
 # %% [markdown]
-# The lubrication step is one projection (its start) plus 1–3 tridiagonal Newton solves
-# (10–30 at contacts and releases for small ε); `benchmarks/bench_memory_models.py` times it
-# interleaved with the adhesion step and records the load of the shared machine.
+# The lubrication step is about one tridiagonal Newton solve (1.0–1.6 a step on average
+# here, from a cubic prediction in time; up to ~20 at contacts and releases for small ε,
+# where it starts again from the ε = 0 solution, one projection);
+# `benchmarks/bench_memory_models.py` times it interleaved with the adhesion step and
+# records the load of the shared machine.
