@@ -252,3 +252,17 @@ def test_optional_fit_rows_when_present():
     assert row[4] == "ε 5 % ✗"  # |−6 %| is over 5 %
     lub["error_pct"] = -1.07
     assert table_row(res, pt.row_fit_lubrication)[4] == "ε 5 % ✓"
+
+
+def test_every_stored_result_names_the_script_that_writes_it():
+    """The staleness note compares each result's run with its own script (and the library):
+    every stored JSON has one, and it exists (a benchmark renamed or added without its entry
+    would fall back to comparing every script)."""
+    import subprocess
+
+    tracked = subprocess.run(["git", "ls-files", "benchmarks/results/*.json"], cwd=ROOT,
+                             capture_output=True, text=True).stdout.split()
+    names = {Path(p).stem for p in tracked}
+    assert names and names <= set(pt.SCRIPTS), names - set(pt.SCRIPTS)
+    for script in set(pt.SCRIPTS.values()):
+        assert (ROOT / "benchmarks" / script).is_file(), script

@@ -673,18 +673,30 @@ def replace(text, block):
     return "".join(lines[:a]) + block + "".join(lines[b + 1:])
 
 
+# the script that writes each result (its own code, the library's and the shared helpers
+# decide whether a stored run still measures the code)
+SCRIPTS = {"simulation": "bench_simulation.py", "simulation_scale": "bench_simulation.py",
+           "projection": "bench_projection.py", "projection_step": "bench_projection.py",
+           "gradient": "bench_gradient.py", "ensemble": "bench_ensemble.py",
+           "recompile": "bench_recompile.py", "fit": "bench_fit.py", "fit_general": "bench_fit.py",
+           "speed_accuracy": "bench_speed_accuracy.py", "memory_models": "bench_memory_models.py"}
+
+
 def stale(results, root=ROOT):
-    """Lines for the results whose code changed since their run, or with no commit."""
+    """Lines for the results whose code (the library, their script, the benchmarks' shared
+    helpers) changed since their run, or with no commit."""
     out = []
     for name, d in results.items():
         commit = ((d.get("machine") or {}).get("code") or {}).get("commit")
         if not commit:
             out.append(f"{name}.json: no commit recorded")
             continue
+        script = SCRIPTS.get(name)
+        paths = (["jgranular", "benchmarks/_common.py", f"benchmarks/{script}"] if script else
+                 ["jgranular", "benchmarks", ":(exclude)benchmarks/results"])
         try:
-            r = subprocess.run(["git", "diff", "--quiet", commit, "HEAD", "--", "jgranular",
-                                "benchmarks", ":(exclude)benchmarks/results"], cwd=root,
-                               capture_output=True, timeout=30)
+            r = subprocess.run(["git", "diff", "--quiet", commit, "HEAD", "--", *paths],
+                               cwd=root, capture_output=True, timeout=30)
         except (OSError, subprocess.SubprocessError):
             continue
         if r.returncode == 1:
