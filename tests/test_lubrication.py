@@ -107,8 +107,9 @@ def test_floor_through_scene_walls():
     assert np.max(np.abs(np.asarray(traj.U)[stuck])) < 1e-3
     t_w, q_w, _ = wall_run(1e-6, 1.0, 1e-3, 3.0)  # System built by hand: the same run,
     # up to Newton's tolerance (h is a constant there: other round-off, other stops), which
-    # the positions sum over the steps (h δG/m each). The scene's positions are reported
-    # inside the walls: a stuck particle's may lie past the wall by that drift (5e-10 here)
+    # the positions sum over the steps (h δG/m each; 3.9e-12 apart here). The scene's
+    # positions are reported inside the walls: a stuck particle's may lie past the wall by
+    # that drift (5.3e-10 here)
     np.testing.assert_allclose(q[1:], np.maximum(q_w, 0.0), atol=1e-10)
     with pytest.raises(ValueError, match="wall"):
         jg.simulate(jg.Scene([1.0], [0.0], [0.0], walls=(-0.5, None)), force, 1.0, 0.1,
@@ -164,10 +165,7 @@ def test_no_nan_no_crossing_and_momentum(eps):
     p0 = np.sum(m * np.asarray(scene.U0))
     assert np.max(np.abs(U @ m - p0)) < 1e-12
     centre = X @ m - np.sum(m * np.asarray(scene.X0)) - np.asarray(traj.t) * p0
-    # the step conserves Σ m S to round-off; the reported X are put in order (running max),
-    # which moves a closed block by the drift of its positions from the carried gaps (the
-    # Newton residual, summed over the steps): 1.2e-12 here at ε = 1e-4
-    assert np.max(np.abs(centre)) < 5e-12
+    assert np.max(np.abs(centre)) < 1e-12
     # X in order with the widths (to round-off); G finite means every gap q0·e^{G/ε} > 0
     w = m  # rho_max = 1
     assert np.min(np.diff(X, axis=1) - 0.5 * (w[1:] + w[:-1])) > -1e-14
