@@ -331,3 +331,28 @@ def test_newton_converges_at_tiny_eps(eps=1e-12):
 
     k = _lubrication.newton_iterations(_blocks(), jg.SwitchingForce(0.5, 1.0), 4.0, 1e-2, eps)
     assert k.max() < 16 and k.mean() < 2, np.bincount(k)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 2001])
+def test_thomas_solves_the_newton_matrices(n):
+    """The Thomas solve against scipy's banded LU on matrices of the Newton's kind,
+    diag(w) + hA (symmetric, diagonally dominant; w spanning 1e-12 … 1e12, as open and
+    closed gaps do), at lengths that leave 0–3 rows of padding in its groups of 4."""
+    from scipy.linalg import solve_banded
+
+    from jgranular import _lubrication
+
+    rng = np.random.default_rng(n)
+    minv = rng.uniform(0.5, 2.0, n + 1)
+    off = -minv[1:n]  # hA with h = 1: the gaps' coupling through one particle's 1/m
+    diag = minv[:n] + minv[1:] + 10.0 ** rng.uniform(-12, 12, n)
+    b = rng.normal(size=n)
+    dl = np.concatenate([[0.0], off])
+    du = np.concatenate([off, [0.0]])
+    x = _lubrication.thomas(jnp.asarray(dl), jnp.asarray(du))(jnp.asarray(diag), jnp.asarray(b))
+    # scipy lays the super-diagonal out as [0, off] and the sub-diagonal as [off, 0]: dl, du
+    ref = solve_banded((1, 1), np.stack([dl, diag, du]), b)
+    A = np.diag(diag) + np.diag(off, 1) + np.diag(off, -1)
+    scale = np.max(np.abs(A) @ np.abs(ref) + np.abs(b))
+    assert np.max(np.abs(A @ np.asarray(x) - b)) <= 1e-13 * scale  # backward stable
+    np.testing.assert_allclose(np.asarray(x), ref, rtol=1e-10, atol=1e-14 * np.max(np.abs(ref)))
