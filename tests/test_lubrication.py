@@ -110,7 +110,7 @@ def test_floor_through_scene_walls():
     # the positions sum over the steps (h δG/m each; 3.9e-12 apart here). The scene's
     # positions are reported inside the walls: a stuck particle's may lie past the wall by
     # that drift (5.3e-10 here)
-    np.testing.assert_allclose(q[1:], np.maximum(q_w, 0.0), atol=1e-10)
+    np.testing.assert_allclose(q[1:], np.maximum(q_w, 0.0), atol=2e-11)
     with pytest.raises(ValueError, match="wall"):
         jg.simulate(jg.Scene([1.0], [0.0], [0.0], walls=(-0.5, None)), force, 1.0, 0.1,
                     memory=jg.Lubrication(1e-3))
