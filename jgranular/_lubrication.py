@@ -132,8 +132,12 @@ class Lubrication(mem.MemoryModel):
         # ln q(0), carried (a log of n + 1 values costs about a Newton iteration's solve);
         # +inf marks a side without a wall
         log_q0 = jnp.where(active, jnp.log(jnp.where(active, q0, 1.0)), jnp.inf)
+        # and the gaps q = q(0)·e^{G/ε} themselves (1 on a side without a wall): each step's
+        # Newton ends on them, and the next step's free flight starts from them
+        q = jnp.where(active, q0, 1.0)
         keep_U, keep_G = mem.wants(outputs)
-        return (S0, G, U0, log_q0, (G, G, G)), (S0, U0 if keep_U else None, G if keep_G else None)
+        return ((S0, G, U0, log_q0, q, (G, G, G)),
+                (S0, U0 if keep_U else None, G if keep_G else None))
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
         keep_U, keep_G = mem.wants(outputs)
@@ -143,7 +147,7 @@ class Lubrication(mem.MemoryModel):
 
     def advance(self, sys, state, t0, h, force, quadrature):
         """One step: (the new state, the number of Newton iterations it took)."""
-        S, G, U_free, log_q0_inf, past = state
+        S, G, U_free, log_q0_inf, q, past = state
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
@@ -151,7 +155,7 @@ class Lubrication(mem.MemoryModel):
         active = jnp.isfinite(log_q0_inf)
         log_q0 = jnp.where(active, log_q0_inf, 0.0)
         # the free flight of the gaps, from the carried (exact, unresolvable) gaps
-        qZ = jnp.where(active, jnp.exp(log_q0 + G / eps) + diff_op(v), 0.0)
+        qZ = jnp.where(active, q + diff_op(v), 0.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
         # the prediction: G extrapolated cubically from the last four steps (G is smooth in
         # time away from contacts; on the benchmark's two blocks at ε = 1e-3, 1.62 Newton
@@ -167,11 +171,12 @@ class Lubrication(mem.MemoryModel):
         def limit():
             return lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
 
-        G_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_pred, limit)
-        G_new, past = jax.tree_util.tree_map(lambda new, old: jnp.where(moving, new, old),
-                                             (G_new, (G, G1, G2)), (G, past))
+        G_new, q_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_pred, limit)
+        G_new, q_new, past = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(moving, new, old), (G_new, q_new, (G, G1, G2)),
+            (G, q, past))
         S_new = Z - h * minv * diff_adj(G_new)
-        return (S_new, G_new, U_free + dU, log_q0_inf, past), iterations * moving
+        return (S_new, G_new, U_free + dU, log_q0_inf, q_new, past), iterations * moving
 
     def observe(self, sys, force, frames, outputs):
         S, U_free, G = frames
@@ -432,7 +437,9 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
                            begin(G_pred, 0, PREDICTED))
     carry = lax.cond(carry[-1] == FAR, lambda c: begin(limit(), c[-2], LIMIT), lambda c: c, carry)
     carry = lax.while_loop(cond, iterate, carry)
-    return carry[0], carry[-2].astype(qZ.dtype)  # a float: custom_root's aux gets a tangent
+    # G, the gaps at G (its last evaluation), and the count (a float: custom_root's aux gets
+    # a tangent)
+    return carry[0], (carry[2], carry[-2].astype(qZ.dtype))
 
 
 def _tridiagonal_of(g, N, dtype):
@@ -446,8 +453,9 @@ def _tridiagonal_of(g, N, dtype):
 
 
 def solve_gaps(log_q0, qZ, minv, active, eps, h, G_pred, limit):
-    """(G^{n+1} of one step, the Newton iterations it took); G is differentiable by the
-    implicit function theorem (the starts G_pred and ``limit()`` carry no derivative)."""
+    """(G^{n+1} of one step, its gaps q(0)·e^{G/ε}, the Newton iterations it took); G is
+    differentiable by the implicit function theorem (the starts G_pred and ``limit()`` carry
+    no derivative), the gaps through G."""
     args = (log_q0, qZ, minv, active, eps, h)
 
     def f(G):
@@ -460,7 +468,24 @@ def solve_gaps(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         dl, d, du = _tridiagonal_of(g, y.shape[0], y.dtype)
         return lax.linalg.tridiagonal_solve(dl, d, du, y[:, None])[:, 0]
 
-    return lax.custom_root(f, lax.stop_gradient(G_pred), solve, tangent_solve, has_aux=True)
+    G, (q, iterations) = lax.custom_root(f, lax.stop_gradient(G_pred), solve, tangent_solve,
+                                         has_aux=True)
+    return G, _gaps_at(G, log_q0, 1.0 / eps, lax.stop_gradient(q)), iterations
+
+
+@jax.custom_jvp
+def _gaps_at(G, log_q0, inv_eps, q):
+    """q = exp(log_q0 + G·inv_eps), given q: Newton's last evaluation computed it (an
+    exponential less per step; on XLA:CPU, fused into the free flight's concatenation, it ran
+    as a scalar loop at ~10 ns a value), differentiable as the exponential it is."""
+    return q
+
+
+@_gaps_at.defjvp
+def _gaps_at_jvp(primals, tangents):
+    G, _, inv_eps, q = primals
+    dG, d_log_q0, d_inv_eps, _ = tangents
+    return q, q * (d_log_q0 + dG * inv_eps + G * d_inv_eps)
 
 
 def newton_iterations(scene, force, t_final, dt, epsilon, quadrature="exact"):
