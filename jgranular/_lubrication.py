@@ -326,10 +326,11 @@ def _top(dtype):
 
 
 def _maxima(*xs):
-    """The maxima of equally shaped arrays in one variadic reduction: one loop over the
-    data (XLA:CPU turns a lone max into a tree of three kernels, about 3× slower at n = 2000)."""
-    init = tuple(jnp.asarray(-jnp.inf, x.dtype) for x in xs)
-    return lax.reduce(xs, init, lambda u, v: tuple(map(jnp.maximum, u, v)), (0,))
+    """The maxima of equally shaped arrays, as one row-wise reduction of their stack. On
+    XLA:CPU a lone max is a tree of three kernels, and a variadic reduce, into which XLA fuses
+    the elementwise work that feeds it, runs as a scalar loop (~12 µs at n = 2001 in the
+    Newton iteration; the stack's reduction about a fifth of that)."""
+    return tuple(jnp.max(jnp.stack(xs), axis=1))
 
 
 def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
