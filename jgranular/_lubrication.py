@@ -126,7 +126,10 @@ class Lubrication(mem.MemoryModel):
                     f"{gap:.3g}: the lubrication force eps*dq/dt/q is infinite there")
 
     def init(self, sys, force, S0, U0, outputs):
-        q0 = gaps(sys, S0)
+        # the gap vectors (G, q, ln q(0) and G's history) are padded with inactive gaps to a
+        # multiple of ROWS: the Thomas loops then take them as rows without a copy (on
+        # XLA:CPU a padding copy fused with the Newton update ran as a scalar loop)
+        q0 = _padded(gaps(sys, S0), jnp.inf)
         G = jnp.zeros_like(q0)
         active = jnp.isfinite(q0)
         # ln q(0), carried (a log of n + 1 values costs about a Newton iteration's solve);
@@ -137,17 +140,18 @@ class Lubrication(mem.MemoryModel):
         q = jnp.where(active, q0, 1.0)
         keep_U, keep_G = mem.wants(outputs)
         return ((S0, G, U0, log_q0, q, (G, G, G)),
-                (S0, U0 if keep_U else None, G if keep_G else None))
+                (S0, U0 if keep_U else None, G[:S0.shape[-1] + 1] if keep_G else None))
 
     def step(self, sys, state, t0, h, force, quadrature, outputs):
         keep_U, keep_G = mem.wants(outputs)
         state, _ = self.advance(sys, state, t0, h, force, quadrature)
         S, G, U_free = state[:3]
-        return state, (S, U_free if keep_U else None, G if keep_G else None)
+        return state, (S, U_free if keep_U else None, G[:S.shape[-1] + 1] if keep_G else None)
 
     def advance(self, sys, state, t0, h, force, quadrature):
         """One step: (the new state, the number of Newton iterations it took)."""
-        S, G, U_free, log_q0_inf, q, past = state
+        S, G, U_free, log_q0_inf, q, past = state  # the gap vectors padded (``_padded``)
+        n = S.shape[-1]
         eps = jnp.asarray(self.epsilon, S.dtype)
         dU, dZ = force.step(t0, h, S + sys.Xt, U_free, quadrature)
         v = h * U_free + dZ
@@ -155,8 +159,9 @@ class Lubrication(mem.MemoryModel):
         active = jnp.isfinite(log_q0_inf)
         log_q0 = jnp.where(active, log_q0_inf, 0.0)
         # the free flight of the gaps, from the carried (exact, unresolvable) gaps
-        qZ = jnp.where(active, q + diff_op(v), 0.0)
+        qZ = jnp.where(active, q + _padded(diff_op(v), 0.0), 0.0)
         minv = 1.0 / jnp.broadcast_to(sys.m, S.shape)
+        minv_p = _padded(minv, 0.0, G.shape[-1] - 1)  # padding gaps couple to nothing
         # the prediction: G extrapolated cubically from the last four steps (G is smooth in
         # time away from contacts; on the benchmark's two blocks at ε = 1e-3, 1.62 Newton
         # iterations a step, where the quadratic took 1.83 and the linear 2G^n − G^{n−1} 2.32)
@@ -169,13 +174,15 @@ class Lubrication(mem.MemoryModel):
         hs = jnp.where(moving, h, 1.0)
 
         def limit():
-            return lax.stop_gradient(_adhesion_start(sys, Z, log_q0, active, eps, hs))
+            G0 = _adhesion_start(sys, Z, log_q0[:n + 1], active[:n + 1], eps, hs)
+            return lax.stop_gradient(_padded(G0, 0.0))
 
-        G_new, q_new, iterations = solve_gaps(log_q0, qZ, minv, active, eps, hs, G_pred, limit)
+        G_new, q_new, iterations = solve_gaps(log_q0, qZ, minv_p, active, eps, hs, G_pred,
+                                              limit)
         G_new, q_new, past = jax.tree_util.tree_map(
             lambda new, old: jnp.where(moving, new, old), (G_new, q_new, (G, G1, G2)),
             (G, q, past))
-        S_new = Z - h * minv * diff_adj(G_new)
+        S_new = Z - h * minv * diff_adj(G_new[:n + 1])
         return (S_new, G_new, U_free + dU, log_q0_inf, q_new, past), iterations * moving
 
     def observe(self, sys, force, frames, outputs):
@@ -196,6 +203,13 @@ _pytree(Lubrication, ("epsilon",))
 
 
 # ------------------------------------------------------------------ gap algebra
+
+def _padded(x, fill, size=None):
+    """x [k] padded with ``fill`` to ``size`` (default: k rounded up to a multiple of ROWS)."""
+    k = x.shape[-1]
+    size = k + (-k % ROWS) if size is None else size
+    return x if size == k else jnp.concatenate([x, jnp.full((size - k,), fill, x.dtype)])
+
 
 def gaps(sys, S):
     """q [n+1]: gap to the left wall, gaps between neighbours, gap to the right wall
@@ -283,10 +297,9 @@ def thomas(dl, du):
     elimination carries the pivot's inverse, 1/p_i = 1/(d_i − dl_i du_{i−1}/p_{i−1}), with the
     products dl_i du_{i−1} formed ahead: one multiplication fewer on the serial chain."""
     n, k = du.shape[0], ROWS
-    pad = -n % k
 
-    def rows(x, fill):
-        return jnp.concatenate([x, jnp.full((pad,), fill, x.dtype)]).reshape(-1, k)
+    def rows(x, fill):  # a reshape alone when n is a multiple of ROWS (the Newton's vectors)
+        return _padded(x, fill).reshape(-1, k)
 
     zero = jnp.zeros((), du.dtype)
     a, c = rows(dl, 0.0), rows(du, 0.0)
