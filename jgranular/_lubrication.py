@@ -62,6 +62,7 @@ MAX_NEWTON = 64  # Newton iterations per step at most (measured: 1–3 typical, 
 RESTART = 3  # Newton iterations from the prediction before it starts again from the limit
 PREDICTED, FAR, LIMIT = 0, 1, 2  # the phases of a step's Newton: from the prediction, or the limit
 GROWTH = 30.0  # a gap grows at most by e^GROWTH in one Newton iteration (overshoot guard)
+NEAR = 1.0 / 16  # |b/q − 1| up to which ln(b/q) comes from a series, not from two logs
 ROWS = 4  # rows per iteration of the Thomas loops (measured on XLA:CPU; 8 is far slower)
 
 
@@ -384,9 +385,29 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         b = qZ - hAG
         scale = q + jnp.abs(hAG) + jnp.abs(qZ)
         excess = jnp.where(jnp.isfinite(scale), jnp.abs(q - b) - tol * scale, jnp.inf)
-        return (lq, q, b), jnp.where(active, excess, -jnp.inf)
+        # whether the next update needs logs: a row that may take the log form (b or q above
+        # εhA_jj) with its target b not within NEAR of q
+        lo = eps * dA
+        near = (q > 0) & (q < jnp.inf) & (jnp.abs(b - q) <= NEAR * q)
+        far = active & ((b > lo) | (q > lo)) & ~near
+        return (lq, q, b), jnp.where(active, excess, -jnp.inf), far.astype(q.dtype)
 
-    def update(G, lq, q, b):
+    def ln_ratio(tgt, lq, q, logs):
+        # ln(tgt/q): from logs where some row that may take the log form needs them, else
+        # (every such row within NEAR of its target, the common case) from the series
+        # ln(1 + x) = 2 atanh(x/(2 + x)), to round-off for |x| ≤ NEAR (and more accurate
+        # than the difference of two logs)
+        def series():
+            x = (tgt - q) / jnp.where(q > 0, q, 1.0)
+            near = (q > 0) & (jnp.abs(x) <= 2 * NEAR)  # False where q = inf (x = nan)
+            z = jnp.where(near, x / (2 + x), 0.0)
+            z2 = z * z
+            return 2 * z * (1 + z2 * (1 / 3 + z2 * (1 / 5 + z2 * (1 / 7 + z2 * (
+                1 / 9 + z2 * (1 / 11 + z2 / 13))))))
+
+        return lax.cond(logs > 0, lambda: jnp.log(jnp.where(tgt > 0, tgt, 1.0)) - lq, series)
+
+    def update(G, lq, q, b, logs):
         # log form where the gap's exponential term matters at b (b/ε > h A_jj); below it
         # the row is linear in G and b is a cancellation: its log would amplify round-off.
         # Only where its capped step reaches the target (ln b − ln q ≤ GROWTH): on a closed
@@ -398,17 +419,17 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         # (the half keeps this jump's fixed point out of the rows it applies to).
         lo = eps * dA
         tgt = jnp.maximum(b, 0.5 * lo)
-        lt = jnp.log(jnp.where(tgt > 0, tgt, 1.0))
-        log_row = ((b > lo) & (lt - lq <= GROWTH)) | ((b <= lo) & (q > lo))
+        ln_t = ln_ratio(tgt, lq, q, logs)
+        log_row = ((b > lo) & (ln_t <= GROWTH)) | ((b <= lo) & (q > lo))
         w = jnp.where(log_row, tgt, q) * inv_eps
-        r = jnp.where(log_row, tgt * (lt - lq), b - q)
+        r = jnp.where(log_row, tgt * ln_t, b - q)
         r = jnp.where(active, r, -G)
         w = jnp.where(active, w, 0.0)
         return solve(dA + w, r)
 
     def iterate(carry):
-        G, lq, q, b, _, gmax, err, _, k, phase = carry
-        raw = update(G, lq, q, b)
+        G, lq, q, b, logs, _, gmax, err, _, k, phase = carry
+        raw = update(G, lq, q, b, logs)
         # a coupled step can overshoot a gap's opening: at most a factor e^GROWTH per iteration
         d = jnp.minimum(raw, GROWTH * eps)
         # and never past q = e^TOP (an iteration that has not converged stays finite)
@@ -421,9 +442,10 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         ask = jnp.where(GROWTH * eps > floor, raw, d)
         size = jnp.abs(ask) / (tol * (eps + jnp.abs(G)) + floor)
         G = G + d
-        terms, excess = evaluate(G)
-        misfit, gmax, err_new, move = _maxima(excess, jnp.abs(G), size, jnp.abs(raw))
-        carry = (G, *terms, misfit, gmax, err_new, err, k + 1, phase)
+        terms, excess, far = evaluate(G)
+        misfit, gmax, err_new, move, logs = _maxima(excess, jnp.abs(G), size, jnp.abs(raw),
+                                                    far)
+        carry = (G, *terms, logs, misfit, gmax, err_new, err, k + 1, phase)
         # from the prediction, an iteration that moves a G by more than GROWTH·ε (a gap
         # released from deep contact, which the capped steps would crawl to, or a new
         # contact, where Newton lowers G slowly), or RESTART iterations without converging:
@@ -441,9 +463,9 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     inf = jnp.asarray(jnp.inf, qZ.dtype)
 
     def begin(G, k, phase):
-        terms, excess = evaluate(G)
-        misfit, gmax = _maxima(excess, jnp.abs(G))
-        return (G, *terms, misfit, gmax, inf, inf, k, jnp.asarray(phase, jnp.int32))
+        terms, excess, far = evaluate(G)
+        misfit, gmax, logs = _maxima(excess, jnp.abs(G), far)
+        return (G, *terms, logs, misfit, gmax, inf, inf, k, jnp.asarray(phase, jnp.int32))
 
     # Newton from the prediction until it converges or is found far; from the limit (which
     # is right about contacts at small ε) in that case
