@@ -37,6 +37,15 @@ symmetric and tridiagonal. It stops on an update below √eps/100 relative (a ca
 not count as small), on a residual at that tolerance, when the last two updates put the
 remaining error there, or after ``MAX_NEWTON`` iterations.
 
+What a step costs is set by XLA:CPU's code generation as much as by the algorithm: an
+elementwise loop fused with a concatenation, a padding or a variadic reduction runs as scalar
+code, and the float64 log is a libm call per value. So the gaps q = q(0)e^{G/ε} are carried
+from each Newton's last evaluation (no exponential of the state per step), the gap vectors
+are padded once to whole Thomas rows, the maxima are one row-wise max of a stack, and
+ln(b/q) is a series where every row that may take the log form is within NEAR of its
+target (logs in 0–10 % of the benchmark's iterations). ``docs/implementation.md`` has the
+measurements.
+
 Derivatives (both modes, w.r.t. ε, the data and the force) come from the implicit function
 theorem through ``lax.custom_root``: the tangent solves the tridiagonal linearisation
 (extracted from the linearised residual with three probes), never a pass through Newton.
@@ -342,8 +351,8 @@ def _top(dtype):
 def _maxima(*xs):
     """The maxima of equally shaped arrays, as one row-wise reduction of their stack. On
     XLA:CPU a lone max is a tree of three kernels, and a variadic reduce, into which XLA fuses
-    the elementwise work that feeds it, runs as a scalar loop (~12 µs at n = 2001 in the
-    Newton iteration; the stack's reduction about a fifth of that)."""
+    the elementwise work that feeds it, runs as a scalar loop (a profile of the Newton
+    iteration at n = 2004: ~10 µs a call that way, ~4 µs for the stack and its max)."""
     return tuple(jnp.max(jnp.stack(xs), axis=1))
 
 
@@ -395,8 +404,8 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     def ln_ratio(tgt, lq, q, logs):
         # ln(tgt/q): from logs where some row that may take the log form needs them, else
         # (every such row within NEAR of its target, the common case) from the series
-        # ln(1 + x) = 2 atanh(x/(2 + x)), to round-off for |x| ≤ NEAR (and more accurate
-        # than the difference of two logs)
+        # ln(1 + x) = 2 atanh(z), z = x/(2 + x), to z^13: its first omitted term is below
+        # 1e-17 relative for |x| ≤ 2·NEAR (and it is more accurate than a difference of logs)
         def series():
             x = (tgt - q) / jnp.where(q > 0, q, 1.0)
             near = (q > 0) & (jnp.abs(x) <= 2 * NEAR)  # False where q = inf (x = nan)
@@ -512,8 +521,8 @@ def solve_gaps(log_q0, qZ, minv, active, eps, h, G_pred, limit):
 @jax.custom_jvp
 def _gaps_at(G, log_q0, inv_eps, q):
     """q = exp(log_q0 + G·inv_eps), given q: Newton's last evaluation computed it (an
-    exponential less per step; on XLA:CPU, fused into the free flight's concatenation, it ran
-    as a scalar loop at ~10 ns a value), differentiable as the exponential it is."""
+    exponential less per step: on XLA:CPU, fused into the free flight's concatenation, it ran
+    as a scalar loop, 10–15 ns a value), differentiable as the exponential it is."""
     return q
 
 
