@@ -348,6 +348,16 @@ def _top(dtype):
     return 600.0 if info.bits >= 64 else 0.5 * float(np.log(info.max))
 
 
+def _log1p_near(x):
+    """ln(1 + x) for |x| ≤ 2·NEAR, to round-off, by multiplications (no log): 2 atanh(z),
+    z = x/(2 + x), to z^13 (the first omitted term, 2z^15/15, is below 1e-17 relative
+    there). For x = b/q − 1 it is also more accurate than the difference ln b − ln q."""
+    z = x / (2 + x)
+    z2 = z * z
+    return 2 * z * (1 + z2 * (1 / 3 + z2 * (1 / 5 + z2 * (1 / 7 + z2 * (
+        1 / 9 + z2 * (1 / 11 + z2 / 13))))))
+
+
 def _maxima(*xs):
     """The maxima of equally shaped arrays, as one row-wise reduction of their stack. On
     XLA:CPU a lone max is a tree of three kernels, and a variadic reduce, into which XLA fuses
@@ -403,16 +413,11 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
 
     def ln_ratio(tgt, lq, q, logs):
         # ln(tgt/q): from logs where some row that may take the log form needs them, else
-        # (every such row within NEAR of its target, the common case) from the series
-        # ln(1 + x) = 2 atanh(z), z = x/(2 + x), to z^13: its first omitted term is below
-        # 1e-17 relative for |x| ≤ 2·NEAR (and it is more accurate than a difference of logs)
+        # (every such row within NEAR of its target, the common case) from a series
         def series():
             x = (tgt - q) / jnp.where(q > 0, q, 1.0)
             near = (q > 0) & (jnp.abs(x) <= 2 * NEAR)  # False where q = inf (x = nan)
-            z = jnp.where(near, x / (2 + x), 0.0)
-            z2 = z * z
-            return 2 * z * (1 + z2 * (1 / 3 + z2 * (1 / 5 + z2 * (1 / 7 + z2 * (
-                1 / 9 + z2 * (1 / 11 + z2 / 13))))))
+            return _log1p_near(jnp.where(near, x, 0.0))
 
         return lax.cond(logs > 0, lambda: jnp.log(jnp.where(tgt > 0, tgt, 1.0)) - lq, series)
 

@@ -356,3 +356,55 @@ def test_thomas_solves_the_newton_matrices(n):
     scale = np.max(np.abs(A) @ np.abs(ref) + np.abs(b))
     assert np.max(np.abs(A @ np.asarray(x) - b)) <= 1e-13 * scale  # backward stable
     np.testing.assert_allclose(np.asarray(x), ref, rtol=1e-10, atol=1e-14 * np.max(np.abs(ref)))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_log1p_series_to_round_off(dtype):
+    """The series that stands in for ln b − ln q near convergence, against numpy's log1p on
+    all of |x| ≤ 2·NEAR, down to tiny x (where a difference of logs would lose everything)."""
+    from jgranular import _lubrication
+
+    r = 2 * _lubrication.NEAR
+    x = np.concatenate([np.linspace(-r, r, 20001), np.geomspace(1e-300, r, 2000),
+                        -np.geomspace(1e-300, r, 2000)]).astype(dtype)
+    got = np.asarray(_lubrication._log1p_near(jnp.asarray(x)))
+    ref = np.log1p(x.astype(np.float64))
+    # relative to 2 ulp; absolute to twice the smallest normal number (XLA:CPU flushes
+    # subnormals: z = x/(2 + x) is 0 for x below that)
+    info = np.finfo(dtype)
+    assert np.all(np.abs(got - ref) <= 2 * info.eps * np.abs(ref) + 2 * info.tiny)
+
+
+@pytest.mark.parametrize("eps", [1.0, 1e-3, 1e-9])
+def test_carried_gaps_are_exp_of_G(eps):
+    """The state carries the gaps q = q(0)e^{G/ε} from each step's last Newton evaluation
+    (the next free flight starts from them): at every step they are the exponential of the
+    carried G, and the padding gaps stay inert (G = 0, q = 1)."""
+    scene = _blocks()
+    force = jg.SwitchingForce(0.5, 1.0)
+    model = jg.Lubrication(eps)
+    sys_ = mem.system(scene)
+    S0 = scene.X0 - sys_.Xt
+
+    @jax.jit
+    def run():
+        state, _ = model.init(sys_, force, S0, scene.U0, ("X",))
+
+        def one(state, t0):
+            state, _ = model.advance(sys_, state, t0, jnp.asarray(1e-2), force, "exact")
+            return state, (state[1], state[3], state[4])
+
+        return jax.lax.scan(one, state, jnp.arange(300) * 1e-2)[1]
+
+    G, log_q0, q = (np.asarray(a) for a in run())
+    n_gaps = scene.n + 1
+    assert G.shape[1] % 4 == 0 and G.shape[1] >= n_gaps  # whole Thomas rows
+    active = np.isfinite(log_q0)
+    assert not active[:, n_gaps:].any()
+    np.testing.assert_array_equal(G[:, n_gaps:], 0.0)
+    np.testing.assert_array_equal(q[~active], 1.0)
+    ref = np.exp(np.where(active, log_q0, 0.0) + G / eps)
+    assert np.all(q[active] >= 0)
+    if eps < 1:  # the gaps close in these runs: the check covers tiny gaps too
+        assert np.any(ref[active] < 1e-6 * np.exp(np.where(active, log_q0, 0.0))[active])
+    np.testing.assert_allclose(q[active], ref[active], rtol=1e-12, atol=0)
