@@ -68,7 +68,10 @@ chunk that is certainly pools of its own (strictly increasing, above everything 
 below everything after) also enters it as one unit, its first element standing for it,
 and gets its own values back exactly.  The kernel's loops look a slot's unit up from the
 chunk index, so its cost is one iteration per unit plus one per element of the other
-chunks; there is one loop nest, whatever the data.  Same pools as the plain kernel.
+chunks; there is one loop nest, whatever the data.  Same pools as the plain kernel.  The
+chunks are views of the data (a reshape of the whole chunks; the last, partial chunk, the
+tail, always enters element by element), and the results of the whole chunks are written
+over the kernel's output in place: no padded copy of the data, no concatenation.
 ``accurate=True`` (used below float64) re-sums each pool in the fill with Kahan
 compensation.
 
@@ -417,15 +420,16 @@ _SKIP_MIN = 4096
 
 
 def _chunks(y, w):
-    """The data as [r, _CHUNK] rows (edge padded, padding of weight 1) and the padding
-    (edge padding: the repeated last value is a tie, so a padded chunk is never clean)."""
+    """The whole chunks of the data as [r, _CHUNK] rows, and the elements after them (the
+    tail, fewer than _CHUNK; its y and w).
+
+    Views, not copies: the rows are a reshape of the leading elements. (A padded copy of the
+    data, which the kernel read before, cost a third of the adhesion step at N = 2000 on
+    XLA:CPU: the free flight's arithmetic fused into the padding runs as a scalar loop.)"""
     n = y.shape[0]
     c = _CHUNK
-    r = -(-n // c)
-    pad = r * c - n
-    Y = jnp.pad(y, (0, pad), mode="edge").reshape(r, c)
-    Wp = jnp.pad(w, (0, pad), constant_values=1).reshape(r, c)
-    return Y, Wp, pad
+    r = n // c
+    return (y[:r * c].reshape(r, c), w[:r * c].reshape(r, c), (y[r * c:], w[r * c:]))
 
 
 def _chunk_stats(Y, Wp):
@@ -449,12 +453,13 @@ def _chunk_stats(Y, Wp):
                       combine, (1,))
 
 
-def _classify(Y, Wp, pad, clean):
+def _classify(Y, Wp, tail, clean):
     """Each chunk's part in the kernel: [r] arrays (code, clean chunks before it, the
-    chunk's mean and weight), ``code`` as in ``_Units``.
+    chunk's mean and weight), ``code`` as in ``_Units``; the tail (``_chunks``), when there is
+    one, is the last chunk, always of code 0 (its elements enter the kernel one by one).
 
-    *Pooled* (code 2): the chunk never rises (not the padded chunk, whose padding would
-    count); *clean* (code 1, only with ``clean``): it rises throughout, its first element
+    *Pooled* (code 2): the chunk never rises; *clean* (code 1, only with ``clean``): it
+    rises throughout, its first element
     lies above the maximum of everything before it and its last below the minimum of
     everything after it.  Serial loops over the chunks (hoisted kernels; XLA:CPU runs a
     cumulative max/min as a reduce-window, several times slower): the running minimum
@@ -464,6 +469,16 @@ def _classify(Y, Wp, pad, clean):
     r, c = Y.shape
     rises, lo, hi, wsum, dev = _chunk_stats(Y, Wp)
     first, last = Y[:, 0], Y[:, -1]
+    yt = tail[0]
+    if yt.shape[0]:  # the tail: its min and max count for the chunks before it; never a unit
+        def extend(a, v):
+            return jnp.concatenate([a, jnp.reshape(v, (1,)).astype(a.dtype)])
+
+        rises, wsum, dev = extend(rises, 0), extend(wsum, 1), extend(dev, 0)
+        lo, hi = extend(lo, jnp.min(yt)), extend(hi, jnp.max(yt))
+        first, last = extend(first, yt[0]), extend(last, yt[-1])
+    last_full = _I32(r)  # chunks below this index are whole
+    r = rises.shape[0]
     big = jnp.asarray(jnp.inf, Y.dtype)
     if clean:
         def sweep(s):
@@ -472,7 +487,6 @@ def _classify(Y, Wp, pad, clean):
             return j, jnp.minimum(mn, _rd(lo, j)), _wr(right, j, mn)  # min after chunk j
 
         right = lax.while_loop(lambda s: s[0] > 0, sweep, (_I32(r), big, jnp.empty_like(lo)))[2]
-    last_full = _I32(r - 1 if pad else r)  # chunks below this index are not padded
 
     def flags(s):
         i, mx, k, code, before, mean, weight = s
@@ -494,26 +508,23 @@ def _classify(Y, Wp, pad, clean):
     return out[3:]
 
 
-def _kernel_rows(Yk, Wk, length, with_weights, accurate, code, mean, weight, starts=False,
+def _kernel_rows(y, w, length, with_weights, accurate, code, mean, weight, starts=False,
                  check=False):
-    """The serial kernel on rows [r, _CHUNK] of chunks in order, up to ``length`` (>= 1)
-    elements, each chunk as ``code`` says (``_Units``; ``mean``, ``weight`` [r] for the
-    units of code 2).
+    """The serial kernel on the data [n] cut in chunks of _CHUNK (the last may be partial),
+    up to ``length`` (>= 1) elements, each chunk as ``code`` says (``_Units``; ``mean``,
+    ``weight`` [r] for the units of code 2).
 
     Returns (solution, block ids from 0 (``starts``: pool-start flags as int32), [pool
-    weights], [with ``check``: ``_serial_fill``'s flag]) as [r, _CHUNK] arrays with a unit's
-    values at its first slot only (``_spread`` copies them over its row).
+    weights], [with ``check``: ``_serial_fill``'s flag]) as [n] arrays with a unit's values
+    at its first slot only (``_spread`` copies them over its row).
     """
-    cap, c = Yk.shape
     units = _Units(code, mean, weight)
-    y, w = Yk.reshape(-1), Wk.reshape(-1)
     resid = _resid(accurate, y)
     sol, bid, f, m, W = _serial_build(y, w, None, length=length, units=units, resid=resid)
     sol, bid, *rest = _serial_fill(sol, bid, w, f, m, W, with_weights,
                                    y if accurate else None, length=length, units=units,
                                    starts=starts, check=check, resid=resid)
-    return (sol.reshape(cap, c), (bid if starts else bid - bid[0]).reshape(cap, c),
-            *(v.reshape(cap, c) for v in rest[:int(with_weights)]), *rest[int(with_weights):])
+    return (sol, bid if starts else bid - bid[0], *rest)
 
 
 def _spread(unit, a):
@@ -553,30 +564,43 @@ def _serial_chunked(y, w, with_weights, accurate, clean=True, starts=False, chec
     """
     n = y.shape[0]
     c = _CHUNK
-    Y, Wp, pad = _chunks(y, w)
-    code, before, mean, weight = _classify(Y, Wp, pad, clean)
-    sol, ids, *wsum = _kernel_rows(Y, Wp, jnp.asarray(n, _I32), with_weights, accurate,
-                                   code, mean, weight, starts, check)
-    order = wsum[int(with_weights):]
-    wsum = wsum[:int(with_weights)]
-    unit = code != 0
+    Y, Wp, tail = _chunks(y, w)
+    r = Y.shape[0]  # whole chunks
+    code, before, mean, weight = _classify(Y, Wp, tail, clean)
+    flat = _kernel_rows(y, w, jnp.asarray(n, _I32), with_weights, accurate, code, mean,
+                        weight, starts, check)
+    order = flat[2 + int(with_weights):]
+    flat = list(flat[:2 + int(with_weights)])
+    if starts:
+        flat[1] = flat[1] != 0
+    sol, ids, *wsum = (a[:r * c].reshape(r, c) for a in flat)  # the whole chunks' rows
+    if clean and not starts and n > r * c:  # the tail's ids: after every clean chunk's c − 1
+        flat[1] = flat[1] + (c - 1) * before[r]
+    unit = (code != 0)[:r]
     col = jnp.arange(c, dtype=_I32)[None, :]
     sol = _spread(unit, sol)
     wsum = [_spread(unit, v) for v in wsum]
     if starts:  # a unit's pool can only start at its first slot
-        ids = jnp.where(unit[:, None], (col == 0) & (ids[:, :1] != 0), ids != 0)
+        ids = jnp.where(unit[:, None], (col == 0) & ids[:, :1], ids)
     else:
         ids = _spread(unit, ids)
     if clean:
         # a clean chunk is one pool in the kernel and c pools here, exactly its own values
-        is_clean = (code == 1)[:, None]
+        is_clean = (code == 1)[:r, None]
         sol = jnp.where(is_clean, Y, sol)
         wsum = [jnp.where(is_clean, Wp, v) for v in wsum]
         if starts:
             ids = ids | is_clean
         else:
-            ids = ids + (c - 1) * before[:, None] + jnp.where(is_clean, col, 0)
-    return (*(a.reshape(-1)[:n] for a in (sol, ids, *wsum)), *order)
+            ids = ids + (c - 1) * before[:r, None] + jnp.where(is_clean, col, 0)
+    rows = (sol, ids, *wsum)
+    if n == r * c:
+        return (*(a.reshape(-1) for a in rows), *order)
+    # the rows written over the kernel's own output, whose tail is final (in place: no
+    # concatenation, which XLA:CPU would fuse into the consumers as scalar loops)
+    return (*(lax.dynamic_update_slice(f, a.reshape(-1), (0,)) for f, a in zip(flat, rows,
+                                                                             strict=True)),
+            *order)
 
 
 def _serial_single(y, w, start, with_weights, accurate=False, skip=True, starts=False,

@@ -511,7 +511,7 @@ SKIP_CASES = {  # name: (n, congested blocks, range of the fraction of chunks th
     # compressed blocks are runs of descending chunks: one kernel iteration per chunk
     # inside them
     "blocks_80pc": (8192, [(0, 3000), (3100, 6700)], (1 / 2, 1)),
-    "block_at_the_end": (5001, [(4700, 5001)], (0.01, 1 / 8)),  # the padded chunk kept
+    "block_at_the_end": (5001, [(4700, 5001)], (0.01, 1 / 8)),  # the tail (partial) chunk kept
     "block_at_the_start": (4096, [(0, 50)], (0.001, 1 / 8)),
 }
 
@@ -579,8 +579,9 @@ def test_units_and_elements_give_the_same_pools():
 
     def run(u):
         code = jnp.where(u, 2, 0).astype(jnp.int32)
-        return [_spread(u, a) for a in _kernel_rows(Y, W, jnp.int32(y.size), True, False,
-                                                    code, mean, weight)]
+        return [_spread(u, a.reshape(Y.shape))
+                for a in _kernel_rows(Y.reshape(-1), W.reshape(-1), jnp.int32(y.size), True,
+                                      False, code, mean, weight)]
 
     run = jax.jit(run)
     (s1, b1, w1), (s0, b0, w0) = run(desc), run(jnp.zeros_like(desc))
