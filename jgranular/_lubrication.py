@@ -369,7 +369,8 @@ def _maxima(*xs):
 def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     """Newton on the step's equation, row by row in exponential or logarithmic form, from
     the prediction G_pred, or from the ε → 0 limit ``limit()`` where the prediction is far;
-    (G, the number of iterations, as a float: custom_root gives its aux a tangent).
+    (G, (the gaps q(0)·e^{G/ε} of its last evaluation, the number of iterations as a float:
+    custom_root gives its aux a tangent)).
 
     The prediction is far when an iteration from it moves some G by more than GROWTH·ε (a
     gap released from deep contact, which the capped steps would crawl to at e^GROWTH an
@@ -392,6 +393,7 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
     floor_ulps = 64 * float(np.finfo(qZ.dtype).eps)
     top = _top(qZ.dtype)
     inv_eps = 1.0 / eps
+    lo = eps * dA  # εhA_jj: below it a row is linear in G (the exponential form)
 
     def evaluate(G):
         # the terms of the residual q − b at G, and by how much each row's residual exceeds
@@ -406,7 +408,6 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         excess = jnp.where(jnp.isfinite(scale), jnp.abs(q - b) - tol * scale, jnp.inf)
         # whether the next update needs logs: a row that may take the log form (b or q above
         # εhA_jj) with its target b not within NEAR of q
-        lo = eps * dA
         near = (q > 0) & (q < jnp.inf) & (jnp.abs(b - q) <= NEAR * q)
         far = active & ((b > lo) | (q > lo)) & ~near
         return (lq, q, b), jnp.where(active, excess, -jnp.inf), far.astype(q.dtype)
@@ -431,7 +432,6 @@ def _newton(log_q0, qZ, minv, active, eps, h, G_pred, limit):
         # ≥ b) is sent down to max(b, εhA_jj/2) in log form: the exponential form would lower
         # it by one e-fold an iteration; below εhA_jj the row is linear and Newton quadratic
         # (the half keeps this jump's fixed point out of the rows it applies to).
-        lo = eps * dA
         tgt = jnp.maximum(b, 0.5 * lo)
         ln_t = ln_ratio(tgt, lq, q, logs)
         log_row = ((b > lo) & (ln_t <= GROWTH)) | ((b <= lo) & (q > lo))

@@ -423,9 +423,10 @@ def _chunks(y, w):
     """The whole chunks of the data as [r, _CHUNK] rows, and the elements after them (the
     tail, fewer than _CHUNK; its y and w).
 
-    Views, not copies: the rows are a reshape of the leading elements. (A padded copy of the
-    data, which the kernel read before, cost a third of the adhesion step at N = 2000 on
-    XLA:CPU: the free flight's arithmetic fused into the padding runs as a scalar loop.)"""
+    Views, not copies: the rows are a reshape of the leading elements. (The kernel used to read
+    a padded copy of the data; XLA:CPU fused the free flight's arithmetic into the padding, a
+    scalar loop: the adhesion step of two blocks took 16.6 µs at N = 2000 against 12.4 µs at
+    N = 2016, whose chunks are whole.)"""
     n = y.shape[0]
     c = _CHUNK
     r = n // c
@@ -478,7 +479,7 @@ def _classify(Y, Wp, tail, clean):
         lo, hi = extend(lo, jnp.min(yt)), extend(hi, jnp.max(yt))
         first, last = extend(first, yt[0]), extend(last, yt[-1])
     last_full = _I32(r)  # chunks below this index are whole
-    r = rises.shape[0]
+    r = rises.shape[0]  # the chunks, the tail included
     big = jnp.asarray(jnp.inf, Y.dtype)
     if clean:
         def sweep(s):
@@ -574,7 +575,9 @@ def _serial_chunked(y, w, with_weights, accurate, clean=True, starts=False, chec
     if starts:
         flat[1] = flat[1] != 0
     sol, ids, *wsum = (a[:r * c].reshape(r, c) for a in flat)  # the whole chunks' rows
-    if clean and not starts and n > r * c:  # the tail's ids: after every clean chunk's c − 1
+    # the kernel's output under them is final for the tail, but for the tail's ids, which
+    # follow every clean chunk's c − 1 extra ids
+    if clean and not starts and n > r * c:
         flat[1] = flat[1] + (c - 1) * before[r]
     unit = (code != 0)[:r]
     col = jnp.arange(c, dtype=_I32)[None, :]
