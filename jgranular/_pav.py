@@ -123,6 +123,19 @@ def _wr(a, i, v):
     return lax.dynamic_update_slice(a, jnp.reshape(v, (1,)).astype(a.dtype), (i,), **_NN)
 
 
+# min / max as a comparison and a select. XLA's minimum and maximum propagate NaN, which
+# XLA:CPU emits as extra compares and selects per element that keep its reductions from
+# vectorising (the chunk statistics cost 1.2x as much). The kernels only compare with
+# what these return, and a NaN in a chunk already keeps it from being a unit (every
+# comparison with it is false), so which operand a NaN-free select returns is enough.
+def _min(a, b):
+    return lax.select(a < b, a, b)
+
+
+def _max(a, b):
+    return lax.select(a > b, a, b)
+
+
 # ---------------------------------------------------------------------------
 # Serial kernel
 # ---------------------------------------------------------------------------
@@ -487,7 +500,7 @@ def _chunk_stats(Y, Wp):
     up = jnp.concatenate([jnp.zeros((r, 1), _I32), (Y[:, 1:] > Y[:, :-1]).astype(_I32)], axis=1)
 
     def combine(a, b):
-        return (a[0] + b[0], jnp.minimum(a[1], b[1]), jnp.maximum(a[2], b[2]), a[3] + b[3],
+        return (a[0] + b[0], _min(a[1], b[1]), _max(a[2], b[2]), a[3] + b[3],
                 a[4] + b[4])
 
     z = jnp.zeros((), Y.dtype)
@@ -521,7 +534,8 @@ def _classify(Y, Wp, tail, clean):
             return jnp.concatenate([a, jnp.reshape(v, (1,)).astype(a.dtype)])
 
         rises, wsum, dev = extend(rises, 0), extend(wsum, 1), extend(dev, 0)
-        lo, hi = extend(lo, jnp.min(yt)), extend(hi, jnp.max(yt))
+        lo = extend(lo, lax.reduce(yt, jnp.asarray(jnp.inf, yt.dtype), _min, (0,)))
+        hi = extend(hi, lax.reduce(yt, jnp.asarray(-jnp.inf, yt.dtype), _max, (0,)))
         first, last = extend(first, yt[0]), extend(last, yt[-1])
     last_full = _I32(r)  # chunks below this index are whole
     r = rises.shape[0]  # the chunks, the tail included
@@ -530,7 +544,7 @@ def _classify(Y, Wp, tail, clean):
         def sweep(s):
             j, mn, right = s
             j = j - 1
-            return j, jnp.minimum(mn, _rd(lo, j)), _wr(right, j, mn)  # min after chunk j
+            return j, _min(mn, _rd(lo, j)), _wr(right, j, mn)  # min after chunk j
 
         right = lax.while_loop(lambda s: s[0] > 0, sweep, (_I32(r), big, jnp.empty_like(lo)))[2]
 
@@ -542,7 +556,7 @@ def _classify(Y, Wp, tail, clean):
         pooled = (ri == 0) & (i < last_full)
         if clean:
             cl = (ri == c - 1) & (mx < _rd(first, i)) & (_rd(last, i) < _rd(right, i))
-            mx = jnp.maximum(mx, _rd(hi, i))
+            mx = _max(mx, _rd(hi, i))
         else:
             cl = jnp.zeros((), bool)
         run = cl & was  # chunk i continues the run that starts at chunk h

@@ -720,6 +720,18 @@ def test_skip_path_kernels_stay_one_loop_nest_each():
                     assert re.fullmatch(r"%while\.\d+_computation", comp), (dt, acc, comp)
 
 
+def test_skip_path_has_no_nan_propagating_min_max():
+    # the chunk statistics' min and max are compares and selects: XLA's minimum/maximum
+    # propagate NaN, and XLA:CPU's extra compares for it kept the reduction from vectorising
+    # (the heterogeneous scene at N = 1e5 took 1.2x as long)
+    from jgranular._pav import _SKIP_MIN
+    n = _SKIP_MIN + 7
+    for dt in (jnp.float64, jnp.float32):
+        txt = _hlo(pav, jnp.zeros(n, dt), jnp.ones(n, dt))
+        found = re.findall(r"= f(?:32|64)\[[^\n]*? (?:minimum|maximum)\(", txt)
+        assert not found, (dt, found[:3])
+
+
 @pytest.mark.parametrize("n", [300, 3001, 8192, 20_011])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_starts_are_the_pool_starts(n, dtype):
