@@ -125,9 +125,9 @@ def _wr(a, i, v):
 
 # min / max as a comparison and a select. XLA's minimum and maximum propagate NaN, which
 # XLA:CPU emits as extra compares and selects per element that keep its reductions from
-# vectorising (the chunk statistics cost 1.2x as much). The kernels only compare with
-# what these return, and a NaN in a chunk already keeps it from being a unit (every
-# comparison with it is false), so which operand a NaN-free select returns is enough.
+# vectorising (measured: docs/implementation.md). The kernels only compare with what these
+# return, and a NaN in a chunk already keeps it from being a unit (every comparison with it
+# is false), so which operand a NaN-free select returns is enough.
 def _min(a, b):
     return lax.select(a < b, a, b)
 
@@ -150,7 +150,7 @@ class _Units:
     of clean chunks is one unit; never visited).  ``span`` [r] (optional; else every unit
     is one chunk): the slots a unit starting at chunk k spans.  Looked up from the slot
     index inside the loops (a few scalar ops; full-size jump and head arrays would cost
-    passes over the data).  ``dev`` [r] (optional, for the accurate fill): every chunk's
+    passes over the data).  ``dev`` [r] (needed by the accurate fill): every chunk's
     Σ w·(y − its first y), the ``weight`` being every chunk's total weight (``_classify``).
     """
 
@@ -355,7 +355,8 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
     """
     n = sol.shape[0]
     accurate = y is not None
-    chunkwise = accurate and units is not None and units.dev is not None
+    chunkwise = accurate and units is not None  # units carry their chunks' sums (dev)
+    assert not chunkwise or units.dev is not None
 
     def first(e, f):  # the slot the walk over the block [f, e] starts at
         return e if units is None else units.first(e, f)
@@ -379,10 +380,9 @@ def _serial_fill(sol, bid, w, f, m, W, with_weights, y=None, length=None, units=
                     x_w = jnp.where(whole, wk, wi)
                     x_r = jnp.where(whole, _rd(units.dev, k) + wk * (y0 - m), wi * (yi - m))
                     nxt = jnp.where(whole, i - _CHUNK, i - 1)
-                else:
-                    yi, wi = ((_rd(y, i), _rd(w, i)) if units is None
-                              else units.read(y, w, i)[:2])
-                    x_w, x_r, nxt = wi, wi * (yi - m), prev(i, f)
+                else:  # no units: element by element
+                    yi, wi = _rd(y, i), _rd(w, i)
+                    x_w, x_r, nxt = wi, wi * (yi - m), i - 1
                 sw, cw = _two_sum(sw, cw, x_w)
                 sr, cr = _two_sum(sr, cr, x_r)
                 return nxt, sw, cw, sr, cr

@@ -723,7 +723,7 @@ def test_skip_path_kernels_stay_one_loop_nest_each():
 def test_skip_path_has_no_nan_propagating_min_max():
     # the chunk statistics' min and max are compares and selects: XLA's minimum/maximum
     # propagate NaN, and XLA:CPU's extra compares for it kept the reduction from vectorising
-    # (the heterogeneous scene at N = 1e5 took 1.2x as long)
+    # (what it cost: docs/implementation.md)
     from jgranular._pav import _SKIP_MIN
     n = _SKIP_MIN + 7
     for dt in (jnp.float64, jnp.float32):
