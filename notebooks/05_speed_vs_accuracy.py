@@ -279,8 +279,8 @@ else:
 # **dtype: float32 when 1e-5 is enough.** float32 stalls at about 1e-5 on positions of order
 # 1 (round-off accumulated over the steps). It halves memory, but on a CPU it is seldom
 # much faster: the projection is a scalar loop, and float32 adds an accurate re-summation of each
-# pool's mean (measured 0.96–1.47× the float64 time at the sizes of this sweep, median per
-# scene, moving between runs, and 0.91–0.96× at scale: `benchmarks/results/speed_accuracy.md`,
+# pool's mean (measured 1.09–1.40× the float64 time at the sizes of this sweep, median per
+# scene, moving between runs, and 0.89–1.08× at scale: `benchmarks/results/speed_accuracy.md`,
 # `simulation.md`).
 # float64 needs `jax.config.update("jax_enable_x64", True)` in your program — the library
 # follows the dtype of the scene you give it.
